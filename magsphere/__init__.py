@@ -1,0 +1,1 @@
+"""magsphere: online three-axis magnetometer calibration service for vehicles."""

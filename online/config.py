@@ -1,0 +1,126 @@
+"""Estimator configuration: every threshold is a named, documented value.
+
+Units are in the names or the comments. Values are validated on construction;
+an impossible value raises ``ConfigError`` naming the field.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+
+class ConfigError(ValueError):
+    """A configuration value that cannot be used; the message names the key."""
+
+
+@dataclass(frozen=True, slots=True)
+class EstimatorConfig:
+    """Settings of :class:`online.estimator.OnlineCalibrator`.
+
+    Sample counts are in samples (at 50 Hz, 50 samples = 1 s).
+    """
+
+    #: Exponential forgetting factor per sample, in (0, 1]; 1.0 = no forgetting.
+    #: 0.9999 remembers about 10 000 samples (200 s at 50 Hz).
+    forgetting_factor: float = 1.0
+    #: Weight of the prior (the calibration in force) in sample equivalents. With
+    #: forgetting, directions the data do not excite relax to this prior instead of
+    #: winding up. 0 disables the prior.
+    prior_weight_samples: float = 2000.0
+    #: Evaluate a candidate fit every this many samples while none is in force ...
+    evaluate_every: int = 100
+    #: ... and every this many once a calibration is in force.
+    evaluate_every_accepted: int = 500
+    #: Samples folded into the information matrix per block (a read always flushes).
+    block_size: int = 64
+    #: Fewest samples for any fit.
+    min_samples: int = 200
+    #: Sphere coverage (fraction of the 80 equal-area cells holding data) needed
+    #: for the full ellipsoid model.
+    min_coverage_ellipsoid: float = 0.5
+    #: Coverage below which not even the offset-only (sphere) model is tried.
+    min_coverage_sphere: float = 0.15
+    #: Samples a coverage cell needs before it counts as covered.
+    min_cell_samples: float = 2.0
+    #: Level-turn detection for the horizontal-plane model: the fraction of the 12
+    #: azimuth sectors (about body z) that must hold data ...
+    min_azimuth_coverage: float = 0.9
+    #: ... while the field direction's elevation in the body frame stays within
+    #: this band (deg, half width) around its mean.
+    max_plane_elevation_spread_deg: float = 15.0
+    #: Largest accepted condition number of the (Jacobi-scaled) information of the
+    #: fitted model's parameters.
+    max_condition: float = 1.0e7
+    #: Largest accepted relative RMS fit error of |corrected| / F - 1.
+    max_fit_error: float = 0.05
+    #: Largest accepted 1-sigma heading uncertainty (deg) of a new calibration.
+    max_heading_uncertainty_deg: float = 2.0
+    #: A sample whose corrected magnitude differs from F by more than this
+    #: fraction (under the calibration in force) is an outlier: counted, not used.
+    outlier_gate: float = 0.1
+    #: Disturbance detection: half width (samples) of the window centred on a
+    #: sample; the sample is only used once this many later samples have arrived.
+    disturbance_half_window: int = 25
+    #: A sample is held out as disturbed when more than this fraction of the
+    #: window around it are outliers.
+    disturbance_outlier_fraction: float = 0.2
+    #: Persistent change: time constant (samples) of the running fraction of
+    #: samples that are outliers or disturbed under the calibration in force ...
+    change_window: int = 1000
+    #: ... and the fraction above which the field model is taken to have changed
+    #: (a new payload): the fit restarts from scratch while the calibration in
+    #: force stays until a better one is accepted.
+    change_outlier_fraction: float = 0.5
+    #: Recent inlier samples kept to compare a candidate with the calibration in
+    #: force ("never worse").
+    recent_samples: int = 500
+    #: A candidate replaces the calibration in force only when its fit error on
+    #: the recent samples is lower by at least this fraction.
+    min_improvement: float = 0.02
+    #: Inclination (deg) of the reference field used for the heading uncertainty.
+    reference_inclination_deg: float = 60.0
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ConfigError(f"{f.name}: expected a number, got {value!r}")
+            if not math.isfinite(value):
+                raise ConfigError(f"{f.name}: must be finite, got {value!r}")
+        _check(0.0 < self.forgetting_factor <= 1.0, "forgetting_factor", "in (0, 1]", self)
+        _check(self.prior_weight_samples >= 0, "prior_weight_samples", ">= 0", self)
+        for name in (
+            "evaluate_every", "evaluate_every_accepted", "block_size", "min_samples",
+            "recent_samples", "change_window",
+        ):
+            v = getattr(self, name)
+            _check(isinstance(v, int) and v >= 1, name, "an integer >= 1", self)
+        _check(
+            isinstance(self.disturbance_half_window, int) and self.disturbance_half_window >= 0,
+            "disturbance_half_window", "an integer >= 0", self,
+        )
+        for name in (
+            "min_coverage_ellipsoid", "min_coverage_sphere", "min_azimuth_coverage",
+            "disturbance_outlier_fraction", "change_outlier_fraction",
+        ):
+            _check(0.0 <= getattr(self, name) <= 1.0, name, "in [0, 1]", self)
+        _check(
+            self.min_coverage_sphere <= self.min_coverage_ellipsoid,
+            "min_coverage_sphere", "<= min_coverage_ellipsoid", self,
+        )
+        for name in (
+            "min_cell_samples", "max_condition", "max_fit_error", "outlier_gate",
+            "max_heading_uncertainty_deg", "max_plane_elevation_spread_deg",
+        ):
+            _check(getattr(self, name) > 0, name, "> 0", self)
+        _check(
+            0 <= self.reference_inclination_deg < 90,
+            "reference_inclination_deg", "in [0, 90)", self,
+        )
+        _check(0 <= self.min_improvement < 1, "min_improvement", "in [0, 1)", self)
+
+
+def _check(ok: bool, name: str, what: str, cfg: EstimatorConfig) -> None:
+    if not ok:
+        raise ConfigError(f"{name}: must be {what}, got {getattr(cfg, name)!r}")

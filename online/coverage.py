@@ -1,0 +1,101 @@
+"""Sphere coverage: which directions of the field (about the current centre) hold data.
+
+Directions are binned on an equal-area latitude-longitude grid: equal steps in
+z = cos(colatitude) give equal areas. The coarse grid used for the coverage
+figure has 8 bands x 10 sectors = 80 cells (like a geodesic completion mask). A
+finer grid of 16 x 20 cells keeps, per cell, the weight and the sum of the raw
+samples that fell there, so when the centre estimate moves, the data can be
+re-binned from those cell means without storing every sample.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+COARSE_BANDS, COARSE_SECTORS = 8, 10
+FINE_BANDS, FINE_SECTORS = 16, 20
+AZIMUTH_SECTORS = 12
+N_COARSE = COARSE_BANDS * COARSE_SECTORS
+
+
+def cell_index(directions: np.ndarray, bands: int, sectors: int) -> np.ndarray:
+    """Equal-area cell index of each direction (N, 3); zero vectors go to cell 0."""
+    d = np.asarray(directions, dtype=float).reshape(-1, 3)
+    norm = np.linalg.norm(d, axis=1)
+    norm[norm == 0] = 1.0
+    z = np.clip(d[:, 2] / norm, -1.0, 1.0)
+    band = np.minimum(((z + 1.0) * 0.5 * bands).astype(int), bands - 1)
+    lon = np.arctan2(d[:, 1], d[:, 0])
+    sector = np.minimum(((lon + np.pi) / (2 * np.pi) * sectors).astype(int), sectors - 1)
+    return band * sectors + sector
+
+
+class CoverageMap:
+    """Weights of data per direction cell, relative to a movable centre (raw units)."""
+
+    def __init__(self, center: np.ndarray) -> None:
+        self.center = np.asarray(center, dtype=float).copy()
+        n = FINE_BANDS * FINE_SECTORS
+        self._weight = np.zeros(n)
+        self._sum = np.zeros((n, 3))
+
+    def add(self, raw: np.ndarray, weights: np.ndarray | None = None) -> None:
+        """Add samples (N, 3) raw units with optional weights (N,)."""
+        raw = np.asarray(raw, dtype=float).reshape(-1, 3)
+        if raw.shape[0] == 0:
+            return
+        w = np.ones(raw.shape[0]) if weights is None else np.asarray(weights, dtype=float)
+        idx = cell_index(raw - self.center, FINE_BANDS, FINE_SECTORS)
+        np.add.at(self._weight, idx, w)
+        np.add.at(self._sum, idx, raw * w[:, None])
+
+    def decay(self, factor: float) -> None:
+        """Multiply every weight by ``factor`` (forgetting)."""
+        self._weight *= factor
+        self._sum *= factor
+
+    def recenter(self, center: np.ndarray) -> None:
+        """Re-bin the cell means about a new centre."""
+        means, w = self._means()
+        self.center = np.asarray(center, dtype=float).copy()
+        self._weight[:] = 0.0
+        self._sum[:] = 0.0
+        self.add(means, w)
+
+    def _means(self) -> tuple[np.ndarray, np.ndarray]:
+        keep = self._weight > 0
+        w = self._weight[keep]
+        return self._sum[keep] / w[:, None], w
+
+    def coarse_weights(self) -> np.ndarray:
+        """Weight per coarse cell (80,)."""
+        means, w = self._means()
+        out = np.zeros(N_COARSE)
+        if w.size:
+            np.add.at(out, cell_index(means - self.center, COARSE_BANDS, COARSE_SECTORS), w)
+        return out
+
+    def coverage(self, min_cell: float) -> float:
+        """Fraction of the 80 coarse cells holding at least ``min_cell`` samples."""
+        return float(np.mean(self.coarse_weights() >= min_cell))
+
+    def azimuth_coverage(self, min_cell: float) -> float:
+        """Fraction of the 12 azimuth sectors (about body z) holding data."""
+        means, w = self._means()
+        d = means - self.center
+        sector = ((np.arctan2(d[:, 1], d[:, 0]) + np.pi) / (2 * np.pi) * AZIMUTH_SECTORS)
+        sector = np.minimum(sector.astype(int), AZIMUTH_SECTORS - 1)
+        per = np.zeros(AZIMUTH_SECTORS)
+        np.add.at(per, sector, w)
+        return float(np.mean(per >= min_cell))
+
+    def elevation_spread_deg(self, min_cell: float) -> float:
+        """Largest |elevation - weighted mean elevation| (deg) over occupied fine cells."""
+        means, w = self._means()
+        keep = w >= min_cell
+        if not np.any(keep):
+            return 180.0
+        d = means[keep] - self.center
+        elev = np.degrees(np.arctan2(d[:, 2], np.hypot(d[:, 0], d[:, 1])))
+        mean = float(np.average(elev, weights=w[keep]))
+        return float(np.max(np.abs(elev - mean)))

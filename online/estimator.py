@@ -1,0 +1,737 @@
+"""The online calibrator: recursive least squares on the quadric, gated acceptance.
+
+Data flow for every finite raw sample (raw units, sensor frame):
+
+1. It is gated against the calibration in force (if any): a sample whose
+   corrected magnitude is off by more than ``outlier_gate`` is an *outlier*.
+2. It waits until ``disturbance_half_window`` later samples have arrived. If more
+   than ``disturbance_outlier_fraction`` of the window around it are outliers, the
+   field is disturbed (a passing truck) and the sample is held out as well.
+3. Otherwise it is *used*: its quadric design row is folded into the information
+   matrix Z (augmented normal equations, see :mod:`online.quadric`) with
+   exponential forgetting. This is recursive least squares in information form:
+   the estimate after any sample is the solution of Z, exact whatever the order
+   of folding, so the per-sample path (:meth:`OnlineCalibrator.update`, folding
+   blocks of ``block_size``) and the vectorised path (:meth:`update_many`) give
+   the same estimate to rounding.
+   With forgetting (< 1), Z relaxes towards a prior (stabilised forgetting):
+   Z_n = lambda Z_{n-1} + psi psi^T + (1 - lambda) Z_prior, where Z_prior is the
+   information of ``prior_weight_samples`` ideal samples on the calibration in
+   force. Directions the data do not excite keep the prior instead of winding up.
+
+Every ``evaluate_every`` samples a candidate is fitted and judged. The state
+machine (one function decides it: :func:`_decide`):
+
+- COLLECTING: fewer than ``min_samples`` used, or coverage too low for any model;
+- CONVERGING: a model is supported but its information is not yet well conditioned
+  (or the heading uncertainty is too large);
+- REJECTED: the candidate is not an ellipsoid (not positive definite, radius not
+  positive) or fits badly (fit error), and no calibration is in force;
+- ACCEPTED: a calibration is in force. A later candidate replaces it only when it
+  is better on the recent inlier samples (never worse); otherwise the reason is
+  recorded and the current one stays.
+
+The model follows the coverage: the full ellipsoid when the sphere is covered,
+the horizontal-plane model when the vehicle only turns level, offset only
+(sphere) when coverage is low, never an ellipsoid fitted to a strip.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from . import quadric
+from .config import EstimatorConfig
+from .coverage import CoverageMap
+from .extraction import calibration_from_ellipsoid, symmetric_sqrt
+from .types import (
+    Calibration,
+    CalibrationError,
+    Ellipsoid,
+    EstimatorState,
+    FitModel,
+    FitQuality,
+    Reason,
+)
+
+_PRIOR_DIRECTIONS = 80
+
+
+@dataclass(frozen=True, slots=True)
+class Decision:
+    """Outcome of one evaluation: the state it leads to, why, and the candidate."""
+
+    state: EstimatorState
+    reason: Reason
+    message: str
+    model: FitModel | None = None
+    candidate: Calibration | None = None
+    replace_current: bool = False
+
+
+@dataclass(frozen=True, slots=True)
+class EstimatorStatus:
+    """Counters and state of an estimator (a snapshot)."""
+
+    state: EstimatorState
+    reason: Reason
+    message: str
+    samples_received: int
+    samples_used: int
+    outliers: int
+    disturbed: int
+    non_finite: int
+    pending: int
+    evaluations: int
+    acceptances: int
+    changes: int
+    coverage: float
+    model: FitModel | None
+
+
+@dataclass(frozen=True, slots=True)
+class _Candidate:
+    """What an evaluation measured before deciding."""
+
+    samples_used: int
+    model: FitModel | None
+    coverage: float
+    ellipsoid: Ellipsoid | None = None
+    not_ellipsoid: str = ""
+    condition: float = math.inf
+    fit_error: float = math.inf
+    heading_uncertainty_deg: float = math.inf
+    recent_error: float = math.inf
+    current_recent_error: float = math.inf
+
+
+def fibonacci_directions(n: int) -> np.ndarray:
+    """n nearly uniform unit vectors (N, 3)."""
+    i = np.arange(n) + 0.5
+    z = 1.0 - 2.0 * i / n
+    r = np.sqrt(1.0 - z * z)
+    phi = math.pi * (3.0 - math.sqrt(5.0)) * i
+    return np.column_stack([r * np.cos(phi), r * np.sin(phi), z])
+
+
+class OnlineCalibrator:
+    """Recursive quadric fit with positive-definite, coverage and quality gates.
+
+    Parameters
+    ----------
+    config : thresholds (see :class:`EstimatorConfig`).
+    field_strength : expected |field| F in ``units`` (e.g. uT); None: raw units.
+    units : unit of F, recorded in the calibration.
+    convention : "symmetric" (default) or "seed" (the paper's K^-1).
+    initial : a calibration to start from (warm start); it is in force at once.
+    """
+
+    def __init__(
+        self,
+        config: EstimatorConfig | None = None,
+        *,
+        field_strength: float | None = None,
+        units: str = "uT",
+        convention: str = "symmetric",
+        initial: Calibration | None = None,
+    ) -> None:
+        self.config = config or EstimatorConfig()
+        if convention not in ("symmetric", "seed"):
+            raise ValueError(f"convention must be 'symmetric' or 'seed', got {convention!r}")
+        if field_strength is not None and not (
+            math.isfinite(field_strength) and field_strength > 0
+        ):
+            raise ValueError(f"field_strength must be a positive number, got {field_strength!r}")
+        self.field_strength = field_strength
+        self.units = units if field_strength is not None else "raw"
+        self.convention = convention
+        cfg = self.config
+        self._lam = cfg.forgetting_factor
+        # normalisation u = (x - x0) / scale, set by the first sample
+        self._x0: np.ndarray | None = None
+        self._scale = 1.0
+        self._z = np.zeros((quadric.N_AUG, quadric.N_AUG))
+        self._z_prior: np.ndarray | None = None
+        self._prior_set_at = 0
+        self._ref_pos = 0  # arrival position the decayed sums refer to
+        # samples waiting for their disturbance window
+        self._buf: list[tuple[float, float, float]] = []
+        self._pend_raw = np.zeros((0, 3))
+        self._pend_flag = np.zeros(0, dtype=bool)
+        self._hist_flag = np.zeros(0, dtype=bool)
+        self._recent = np.zeros((cfg.recent_samples, 3))
+        self._recent_n = 0
+        self._recent_i = 0
+        self._coverage: CoverageMap | None = None
+        # counters
+        self.n_arrived = 0
+        self.n_decided = 0
+        self.n_used = 0
+        self._n_fit = 0  # samples in the fit since the last restart
+        self._gating = True
+        self.n_outliers = 0
+        self.n_disturbed = 0
+        self.n_non_finite = 0
+        self.n_evaluations = 0
+        self.n_acceptances = 0
+        self._next_eval = cfg.evaluate_every
+        self._bad_ema = 0.0  # running fraction of outlier/disturbed samples
+        self.n_changes = 0
+        # state
+        self.state = EstimatorState.COLLECTING
+        self.reason = Reason.TOO_FEW_SAMPLES
+        self.message = "no samples yet"
+        self.model: FitModel | None = None
+        self.calibration: Calibration | None = None
+        self.candidate: Calibration | None = None
+        self.last_coverage = 0.0
+        if initial is not None:
+            self._warm_start(initial)
+
+    # ------------------------------------------------------------------ input
+    def update(self, field: tuple[float, float, float] | np.ndarray) -> bool:
+        """Take one raw sample (3 values, raw units). Returns False if not finite.
+
+        A non-finite sample is counted and skipped. The sample is folded into
+        the information in blocks; any read of the estimate sees all samples.
+        """
+        x, y, z = field
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+            self.n_non_finite += 1
+            return False
+        self._buf.append((x, y, z))
+        self.n_arrived += 1
+        if self.n_arrived >= self._next_eval:
+            self._flush()
+            self._evaluate()
+        elif len(self._buf) >= self.config.block_size:
+            self._flush()
+        return True
+
+    def update_many(self, raw: np.ndarray) -> int:
+        """Take many raw samples (N, 3) in order; same result as N calls to update.
+
+        Returns the number of finite samples taken (the others are counted as
+        non-finite and skipped).
+        """
+        raw = np.asarray(raw, dtype=float).reshape(-1, 3)
+        ok = np.all(np.isfinite(raw), axis=1)
+        self.n_non_finite += int(raw.shape[0] - np.count_nonzero(ok))
+        raw = raw[ok]
+        self._flush()
+        i = 0
+        while i < raw.shape[0]:
+            take = min(raw.shape[0] - i, self._next_eval - self.n_arrived)
+            self.n_arrived += take
+            self._ingest(raw[i : i + take])
+            i += take
+            if self.n_arrived >= self._next_eval:
+                self._evaluate()
+        return int(raw.shape[0])
+
+    def finish(self) -> Decision:
+        """End of stream: use the samples still waiting for their window, evaluate."""
+        self._flush()
+        self._decide_pending(final=True)
+        return self._evaluate()
+
+    # -------------------------------------------------------------- reading
+    @property
+    def status(self) -> EstimatorStatus:
+        """A snapshot of counters and state."""
+        return EstimatorStatus(
+            state=self.state,
+            reason=self.reason,
+            message=self.message,
+            samples_received=self.n_arrived + self.n_non_finite,
+            samples_used=self.n_used,
+            outliers=self.n_outliers,
+            disturbed=self.n_disturbed,
+            non_finite=self.n_non_finite,
+            pending=self.n_arrived - self.n_decided,
+            evaluations=self.n_evaluations,
+            acceptances=self.n_acceptances,
+            changes=self.n_changes,
+            coverage=self.last_coverage,
+            model=self.model,
+        )
+
+    def information(self) -> np.ndarray:
+        """Augmented information matrix (10, 10) in the current normalisation."""
+        self._flush()
+        return self._total_information()
+
+    def estimate(self, model: FitModel = FitModel.ELLIPSOID) -> Ellipsoid | None:
+        """Least-squares ellipsoid of all samples used so far (None if not one)."""
+        self._flush()
+        if self._x0 is None:
+            return None
+        try:
+            theta, _, _ = quadric.solve(self._total_information(), model)
+        except np.linalg.LinAlgError:
+            return None
+        e, _ = quadric.ellipsoid_from_theta(theta, self._x0, self._scale)
+        return e
+
+    def covariance(self, model: FitModel = FitModel.ELLIPSOID) -> np.ndarray | None:
+        """Covariance (k, k) of the model's coefficients in normalised units."""
+        self._flush()
+        if self._x0 is None:
+            return None
+        try:
+            theta, zff, _ = quadric.solve(self._total_information(), model)
+        except np.linalg.LinAlgError:
+            return None
+        sigma2 = self._residual_variance(theta, zff.shape[0])
+        return sigma2 * np.linalg.inv(zff)
+
+    def coverage_weights(self) -> np.ndarray:
+        """Per-cell sample weights of the 80-cell coverage grid (for display)."""
+        self._flush()
+        if self._coverage is None:
+            return np.zeros(80)
+        return self._coverage.coarse_weights()
+
+    # ------------------------------------------------------------ internals
+    def _warm_start(self, cal: Calibration) -> None:
+        e = cal.ellipsoid
+        self._x0 = e.center.copy()
+        self._scale = e.mean_radius
+        self._coverage = CoverageMap(self._x0)
+        prior = self._prior_information(e)
+        self._z = prior.copy()
+        if self._lam < 1.0:
+            self._z_prior, self._prior_set_at = prior, 0
+        self.calibration = cal
+        self.model = cal.model
+        self.state = EstimatorState.ACCEPTED
+        self.reason = Reason.WARM_START
+        self.message = "warm start from a stored calibration"
+
+    def _prior_information(self, e: Ellipsoid) -> np.ndarray:
+        w_sqrt = symmetric_sqrt(e.shape)
+        pts = e.center + np.linalg.solve(w_sqrt, fibonacci_directions(_PRIOR_DIRECTIONS).T).T
+        p = quadric.design((pts - self._x0) / self._scale)
+        weight = self.config.prior_weight_samples / _PRIOR_DIRECTIONS
+        return weight * (p.T @ p)
+
+    def _total_information(self) -> np.ndarray:
+        self._decay_to(self.n_decided)
+        if self._z_prior is None:
+            return self._z
+        beta = 1.0 - self._lam ** (self.n_decided - self._prior_set_at)
+        return self._z + beta * self._z_prior
+
+    def _decay_to(self, pos: int) -> None:
+        if pos > self._ref_pos and self._lam < 1.0:
+            self._z *= self._lam ** (pos - self._ref_pos)
+            if self._coverage is not None:
+                self._coverage.decay(self._lam ** (pos - self._ref_pos))
+        self._ref_pos = max(self._ref_pos, pos)
+
+    def _flush(self) -> None:
+        if self._buf:
+            raw = np.array(self._buf)
+            self._buf.clear()
+            self._ingest(raw)
+
+    def _ingest(self, raw: np.ndarray) -> None:
+        """Gate arrived samples (N, 3) and use those whose window is complete."""
+        if raw.shape[0] == 0:
+            return
+        if self._x0 is None:
+            self._x0 = raw[0].copy()
+            self._scale = float(np.linalg.norm(raw[0])) or 1.0
+            self._coverage = CoverageMap(self._x0)
+        flags = self._outlier_flags(raw)
+        self._pend_raw = np.concatenate([self._pend_raw, raw])
+        self._pend_flag = np.concatenate([self._pend_flag, flags])
+        self._decide_pending(final=False)
+
+    def _outlier_flags(self, raw: np.ndarray) -> np.ndarray:
+        cal = self.calibration
+        if cal is None or not self._gating:
+            return np.zeros(raw.shape[0], dtype=bool)
+        mag = np.linalg.norm((raw - cal.offset) @ cal.matrix.T, axis=1) / cal.field_strength
+        return np.abs(mag - 1.0) > self.config.outlier_gate
+
+    def _decide_pending(self, *, final: bool) -> None:
+        half = self.config.disturbance_half_window
+        n_pend = self._pend_flag.shape[0]
+        n_ready = n_pend if final else max(n_pend - half, 0)
+        if n_ready == 0:
+            return
+        h = self._hist_flag.shape[0]
+        flags = np.concatenate([self._hist_flag, self._pend_flag]).astype(np.int64)
+        csum = np.concatenate([[0], np.cumsum(flags)])
+        j = np.arange(n_ready) + h
+        lo = np.maximum(j - half, 0)
+        hi = np.minimum(j + half + 1, flags.shape[0])
+        frac = (csum[hi] - csum[lo]) / (hi - lo)
+        outlier = self._pend_flag[:n_ready]
+        disturbed = (~outlier) & (frac > self.config.disturbance_outlier_fraction)
+        use = ~(outlier | disturbed)
+        self.n_outliers += int(np.count_nonzero(outlier))
+        self.n_disturbed += int(np.count_nonzero(disturbed))
+        keep_a = 1.0 - 1.0 / self.config.change_window
+        wts = keep_a ** np.arange(n_ready - 1, -1, -1, dtype=float)
+        self._bad_ema = keep_a**n_ready * self._bad_ema + (1.0 - keep_a) * float(
+            wts @ (~use).astype(float)
+        )
+        pos = self.n_decided + np.nonzero(use)[0]
+        self._commit(self._pend_raw[:n_ready][use], pos)
+        self.n_decided += n_ready
+        keep = max(half, 0)
+        self._hist_flag = np.concatenate([self._hist_flag, outlier])[-keep:] if keep else (
+            np.zeros(0, dtype=bool)
+        )
+        self._pend_raw = self._pend_raw[n_ready:]
+        self._pend_flag = self._pend_flag[n_ready:]
+
+    def _commit(self, raw: np.ndarray, pos: np.ndarray) -> None:
+        """Fold used samples (N, 3) at arrival positions ``pos`` into Z."""
+        if raw.shape[0] == 0:
+            return
+        last = int(pos[-1])
+        self._decay_to(last)
+        p = quadric.design((raw - self._x0) / self._scale)
+        if self._lam < 1.0:
+            w = self._lam ** (last - pos).astype(float)
+            self._z += p.T @ (p * w[:, None])
+            self._coverage.add(raw, w)
+        else:
+            self._z += p.T @ p
+            self._coverage.add(raw)
+        self.n_used += raw.shape[0]
+        self._n_fit += raw.shape[0]
+        self._remember(raw)
+
+    def _remember(self, raw: np.ndarray) -> None:
+        cap = self._recent.shape[0]
+        raw = raw[-cap:]
+        n = raw.shape[0]
+        idx = (self._recent_i + np.arange(n)) % cap
+        self._recent[idx] = raw
+        self._recent_i = (self._recent_i + n) % cap
+        self._recent_n = min(self._recent_n + n, cap)
+
+    def _recent_samples(self) -> np.ndarray:
+        return self._recent[: self._recent_n]
+
+    def _residual_variance(self, theta: np.ndarray, k: int) -> float:
+        v = np.append(theta, 1.0)
+        cost = float(v @ self._z @ v)
+        n_eff = float(self._z[8, 8])
+        return max(cost, 0.0) / max(n_eff - k, 1.0)
+
+    # ------------------------------------------------------------ evaluation
+    def _evaluate(self) -> Decision:
+        cfg = self.config
+        every = cfg.evaluate_every if self.calibration is None else cfg.evaluate_every_accepted
+        self._next_eval = self.n_arrived + every
+        self.n_evaluations += 1
+        if self.calibration is not None and self._bad_ema > cfg.change_outlier_fraction:
+            return self._restart_fit()
+        cand = self._measure()
+        candidate = self._make_candidate(cand)
+        if candidate is not None and self.calibration is not None:
+            recent = self._recent_samples()
+            cand = replace(
+                cand,
+                recent_error=_recent_error(candidate, recent),
+                current_recent_error=_recent_error(self.calibration, recent),
+            )
+        decision = _decide(self.config, cand, self.calibration, candidate)
+        self._apply(decision)
+        return decision
+
+    def _restart_fit(self) -> Decision:
+        """Persistent residuals under the calibration in force: fit again from scratch.
+
+        The calibration in force stays (and keeps being used for output) until a
+        new candidate beats it on the new data; gating is off until then.
+        """
+        frac = self._bad_ema
+        self.n_changes += 1
+        self._z = np.zeros_like(self._z)
+        self._z_prior = None
+        self._coverage = CoverageMap(self._x0)
+        self._recent_n = self._recent_i = 0
+        self._bad_ema = 0.0
+        self._gating = False
+        self._n_fit = 0
+        d = Decision(
+            EstimatorState.ACCEPTED, Reason.FIELD_CHANGED,
+            f"{100 * frac:.0f} % of recent samples disagree with the calibration in force: "
+            "the field model changed, recalibrating (the current calibration stays until a "
+            "better one is accepted)",
+        )
+        self._apply(d)
+        return d
+
+    def _measure(self) -> _Candidate:
+        cfg = self.config
+        if self._n_fit < cfg.min_samples or self._x0 is None:
+            return _Candidate(self._n_fit, None, self.last_coverage)
+        self._renormalise()
+        cov = self._coverage
+        coverage = cov.coverage(cfg.min_cell_samples)
+        self.last_coverage = coverage
+        model = self._choose_model(coverage)
+        if model is None:
+            return _Candidate(self._n_fit, None, coverage)
+        z = self._total_information()
+        try:
+            theta, zff, _ = quadric.solve(z, model)
+        except np.linalg.LinAlgError:
+            return _Candidate(self._n_fit, model, coverage, condition=math.inf)
+        e, why = quadric.ellipsoid_from_theta(theta, self._x0, self._scale)
+        if e is None:
+            return _Candidate(self._n_fit, model, coverage, not_ellipsoid=why)
+        d = 1.0 / np.sqrt(np.diag(zff))
+        eig = np.linalg.eigvalsh(zff * d[:, None] * d[None, :])
+        condition = float(eig[-1] / eig[0]) if eig[0] > 0 else math.inf
+        sigma2 = self._residual_variance(theta, zff.shape[0])
+        a, b, c = quadric.theta_to_quadric(theta)
+        cu = -np.linalg.solve(a, b)
+        rho2 = float(cu @ a @ cu - c)
+        fit_error = math.sqrt(sigma2) / (2.0 * rho2)
+        unc = self._heading_uncertainty(theta, zff, sigma2, model)
+        return _Candidate(
+            self._n_fit, model, coverage, ellipsoid=e, condition=condition,
+            fit_error=fit_error, heading_uncertainty_deg=unc,
+        )
+
+    def _choose_model(self, coverage: float) -> FitModel | None:
+        cfg = self.config
+        if coverage >= cfg.min_coverage_ellipsoid or self._z_prior is not None:
+            return FitModel.ELLIPSOID
+        cov = self._coverage
+        if (
+            cov.azimuth_coverage(cfg.min_cell_samples) >= cfg.min_azimuth_coverage
+            and cov.elevation_spread_deg(cfg.min_cell_samples) <= cfg.max_plane_elevation_spread_deg
+        ):
+            return FitModel.PLANE
+        if coverage >= cfg.min_coverage_sphere:
+            return FitModel.SPHERE
+        return None
+
+    def _renormalise(self) -> None:
+        """Move the normalisation to the current centre and radius when they drifted."""
+        z = self._total_information()
+        e = None
+        try:
+            theta, _, _ = quadric.solve(z, FitModel.SPHERE)
+            e, _ = quadric.ellipsoid_from_theta(theta, self._x0, self._scale)
+        except np.linalg.LinAlgError:
+            pass
+        if e is None:
+            return
+        x0_new, s_new = e.center, e.mean_radius
+        if (
+            np.linalg.norm(x0_new - self._x0) < 0.25 * self._scale
+            and 0.67 < s_new / self._scale < 1.5
+        ):
+            return
+        lmat = quadric.renormalisation(self._x0, self._scale, x0_new, s_new)
+        self._z = quadric.transform_information(self._z, lmat)
+        if self._z_prior is not None:
+            self._z_prior = quadric.transform_information(self._z_prior, lmat)
+        self._x0, self._scale = x0_new.copy(), float(s_new)
+        self._coverage.recenter(self._x0)
+
+    def _heading_uncertainty(
+        self, theta: np.ndarray, zff: np.ndarray, sigma2: float, model: FitModel
+    ) -> float:
+        """1-sigma heading error (deg) left by the fit's coefficient uncertainty.
+
+        Linear propagation along the principal axes of the coefficient covariance
+        (one-sigma steps), evaluated for a level vehicle at 12 headings in a field
+        of the configured reference inclination.
+        """
+        cov = sigma2 * np.linalg.inv(zff)
+        w, v = np.linalg.eigh(0.5 * (cov + cov.T))
+        steps = quadric.subspace(model) @ (v * np.sqrt(np.clip(w, 0.0, None)))
+        maps = _unit_maps(np.vstack([theta, theta + steps.T]))
+        if maps is None:
+            return math.inf
+        centres, ws = maps
+        inc = math.radians(self.config.reference_inclination_deg)
+        psi = np.linspace(0.0, 2 * math.pi, 12, endpoint=False)
+        c = np.column_stack(
+            [math.cos(inc) * np.cos(psi), -math.cos(inc) * np.sin(psi), np.full(12, math.sin(inc))]
+        )
+        pts = centres[0] + np.linalg.solve(ws[0], c.T).T
+        cp = np.einsum("kij,knj->kni", ws[1:], pts[None, :, :] - centres[1:, None, :])
+        d = np.arctan2(-cp[..., 1], cp[..., 0]) - psi
+        d = (d + math.pi) % (2 * math.pi) - math.pi
+        return float(math.degrees(math.sqrt(np.mean(np.sum(d * d, axis=0)))))
+
+    def _make_candidate(self, cand: _Candidate) -> Calibration | None:
+        if cand.ellipsoid is None:
+            return None
+        quality = FitQuality(
+            samples=int(cand.samples_used),
+            coverage=float(cand.coverage),
+            fit_error=float(cand.fit_error),
+            condition=float(cand.condition),
+            positive_definite=True,
+        )
+        try:
+            cal = calibration_from_ellipsoid(
+                cand.ellipsoid, quality, field_strength=self.field_strength,
+                units=self.units, convention=self.convention, model=cand.model,
+                heading_uncertainty_deg=cand.heading_uncertainty_deg,
+            )
+        except CalibrationError:
+            return None
+        return cal
+
+    def _apply(self, d: Decision) -> None:
+        self.candidate = d.candidate
+        if d.replace_current and d.candidate is not None:
+            self.calibration = d.candidate
+            self.model = d.model
+            self.n_acceptances += 1
+            self._gating = True
+            if self._lam < 1.0 and self.config.prior_weight_samples > 0:
+                self._z_prior = self._prior_information(d.candidate.ellipsoid)
+                self._prior_set_at = self.n_decided
+        if self.calibration is not None:
+            self.state = EstimatorState.ACCEPTED
+        else:
+            self.state = d.state
+        self.reason, self.message = d.reason, d.message
+
+    def recent_fit_error(self, cal: Calibration) -> float:
+        """Relative RMS of |corrected|/F - 1 of ``cal`` on the recent inlier samples."""
+        self._flush()
+        return _recent_error(cal, self._recent_samples())
+
+
+def _unit_maps(thetas: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """Centres (K, 3) and W (K, 3, 3), normalised units, |W (u - c)| = 1 on each quadric.
+
+    None when any of the K quadrics is not an ellipsoid.
+    """
+    d = thetas
+    k = d.shape[0]
+    a = np.empty((k, 3, 3))
+    a[:, 0, 0], a[:, 1, 1] = 1.0 + d[:, 0], 1.0 + d[:, 1]
+    a[:, 2, 2] = 1.0 - d[:, 0] - d[:, 1]
+    a[:, 0, 1] = a[:, 1, 0] = d[:, 2]
+    a[:, 0, 2] = a[:, 2, 0] = d[:, 3]
+    a[:, 1, 2] = a[:, 2, 1] = d[:, 4]
+    w, v = np.linalg.eigh(a)
+    if not np.all(w > 0):
+        return None
+    cu = -np.linalg.solve(a, d[:, 5:8, None])[..., 0]
+    rho2 = np.einsum("ki,kij,kj->k", cu, a, cu) - d[:, 8]
+    if not np.all(rho2 > 0):
+        return None
+    ws = np.einsum("kij,kj,klj->kil", v, np.sqrt(w / rho2[:, None]), v)
+    return cu, ws
+
+
+def _recent_error(cal: Calibration, raw: np.ndarray) -> float:
+    if raw.shape[0] == 0:
+        return math.inf
+    mag = np.linalg.norm(cal.apply(raw), axis=1) / cal.field_strength
+    return float(np.sqrt(np.mean((mag - 1.0) ** 2)))
+
+
+def _decide(
+    cfg: EstimatorConfig,
+    cand: _Candidate,
+    current: Calibration | None,
+    calibration: Calibration | None,
+) -> Decision:
+    """The one transition function: candidate figures -> state, reason, message."""
+    if cand.samples_used < cfg.min_samples:
+        return Decision(
+            EstimatorState.COLLECTING, Reason.TOO_FEW_SAMPLES,
+            f"samples {cand.samples_used} < {cfg.min_samples}",
+        )
+    if cand.model is None:
+        return Decision(
+            EstimatorState.COLLECTING, Reason.LOW_COVERAGE,
+            f"coverage {100 * cand.coverage:.0f} % < {100 * cfg.min_coverage_sphere:.0f} %"
+            " (no model is supported yet: turn the sensor through more directions)",
+        )
+    model = cand.model
+    if cand.not_ellipsoid:
+        reason = (
+            Reason.RADIUS_NOT_POSITIVE if cand.not_ellipsoid.startswith("radius")
+            else Reason.NOT_POSITIVE_DEFINITE
+        )
+        return Decision(EstimatorState.REJECTED, reason, f"{model.value} fit {cand.not_ellipsoid}",
+                        model)
+    if cand.ellipsoid is None or calibration is None:
+        return Decision(
+            EstimatorState.CONVERGING, Reason.ILL_CONDITIONED,
+            f"{model.value} fit: information is singular (the data do not excite it)", model,
+        )
+    if not cand.condition <= cfg.max_condition:
+        return Decision(
+            EstimatorState.CONVERGING, Reason.ILL_CONDITIONED,
+            f"{model.value} fit: condition {cand.condition:.3g} > {cfg.max_condition:.3g}",
+            model, calibration,
+        )
+    if not cand.fit_error <= cfg.max_fit_error:
+        return Decision(
+            EstimatorState.REJECTED, Reason.FIT_ERROR_TOO_HIGH,
+            f"{model.value} fit error {100 * cand.fit_error:.2f} % > "
+            f"{100 * cfg.max_fit_error:.2f} %",
+            model, calibration,
+        )
+    if not cand.heading_uncertainty_deg <= cfg.max_heading_uncertainty_deg:
+        return Decision(
+            EstimatorState.CONVERGING, Reason.ILL_CONDITIONED,
+            f"{model.value} fit: heading uncertainty {cand.heading_uncertainty_deg:.2f} deg > "
+            f"{cfg.max_heading_uncertainty_deg:.2f} deg",
+            model, calibration,
+        )
+    return _never_worse(cfg, model, current, calibration, cand)
+
+
+def _never_worse(
+    cfg: EstimatorConfig,
+    model: FitModel,
+    current: Calibration | None,
+    candidate: Calibration,
+    cand: _Candidate,
+) -> Decision:
+    """Replace the calibration in force only by one that is better on recent data."""
+    if current is None:
+        return Decision(
+            EstimatorState.ACCEPTED, Reason.ACCEPTED,
+            f"accepted {model.value} fit: coverage {100 * cand.coverage:.0f} %, fit error "
+            f"{100 * cand.fit_error:.2f} %, heading uncertainty "
+            f"{cand.heading_uncertainty_deg:.2f} deg",
+            model, candidate, replace_current=True,
+        )
+    e_new, e_cur = cand.recent_error, cand.current_recent_error
+    unc_cur = current.heading_uncertainty_deg
+    unc_cur = math.inf if unc_cur is None else unc_cur
+    fits_better = e_new < e_cur * (1.0 - cfg.min_improvement)
+    no_worse = e_new <= e_cur * (1.0 + cfg.min_improvement)
+    more_certain = cand.heading_uncertainty_deg < unc_cur
+    if fits_better or (no_worse and more_certain):
+        return Decision(
+            EstimatorState.ACCEPTED, Reason.ACCEPTED,
+            f"replaced: recent fit error {100 * e_new:.2f} % vs {100 * e_cur:.2f} %, heading "
+            f"uncertainty {cand.heading_uncertainty_deg:.2f} vs {unc_cur:.2f} deg",
+            model, candidate, replace_current=True,
+        )
+    return Decision(
+        EstimatorState.ACCEPTED, Reason.KEPT_CURRENT,
+        f"kept current: candidate recent fit error {100 * e_new:.2f} % vs {100 * e_cur:.2f} %, "
+        f"heading uncertainty {cand.heading_uncertainty_deg:.2f} vs {unc_cur:.2f} deg",
+        model, candidate,
+    )
+
+
+__all__ = ["Decision", "EstimatorStatus", "OnlineCalibrator", "fibonacci_directions"]

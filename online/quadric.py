@@ -1,0 +1,158 @@
+"""The quadric x^T A x + 2 x^T [p q r]^T + c = 0 in normalised coordinates.
+
+Samples are centred and scaled before anything else, u = (x - x0) / s, so raw
+counts in the thousands and uT are handled alike. The quadric is normalised by
+trace(A) = 3, which keeps every ellipsoid representable (an ellipsoid has
+trace(A) > 0) and is invariant to rotation. With A = I + D, trace(D) = 0:
+
+    Q(u) = |u|^2 + phi(u)^T theta,
+    phi(u) = [ux^2 - uz^2, uy^2 - uz^2, 2 ux uy, 2 ux uz, 2 uy uz, 2 ux, 2 uy, 2 uz, 1]
+    theta  = [d_xx, d_yy, d_xy, d_xz, d_yz, p, q, r, c]
+
+so fitting is linear least squares on the algebraic residual Q(u). The
+information is kept in augmented form: psi(u) = [phi(u); |u|^2], v = [theta; 1],
+Q(u) = psi(u)^T v and the cost of theta is v^T Z v with Z = sum psi psi^T.
+
+Fit models are linear subspaces theta = S phi (see :func:`subspace`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .types import Ellipsoid, FitModel
+
+N_THETA = 9
+N_AUG = 10
+
+
+def design(u: np.ndarray) -> np.ndarray:
+    """Augmented design rows psi(u), (N, 10), for normalised samples u (N, 3)."""
+    u = np.asarray(u, dtype=float).reshape(-1, 3)
+    x, y, z = u[:, 0], u[:, 1], u[:, 2]
+    xx, yy, zz = x * x, y * y, z * z
+    out = np.empty((u.shape[0], N_AUG))
+    out[:, 0] = xx - zz
+    out[:, 1] = yy - zz
+    out[:, 2] = 2.0 * x * y
+    out[:, 3] = 2.0 * x * z
+    out[:, 4] = 2.0 * y * z
+    out[:, 5] = 2.0 * x
+    out[:, 6] = 2.0 * y
+    out[:, 7] = 2.0 * z
+    out[:, 8] = 1.0
+    out[:, 9] = xx + yy + zz
+    return out
+
+
+def theta_to_quadric(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """(A, b, c) of the normalised quadric from theta (trace(A) = 3)."""
+    d_xx, d_yy, d_xy, d_xz, d_yz, p, q, r, c = (float(v) for v in theta)
+    a = np.array(
+        [
+            [1.0 + d_xx, d_xy, d_xz],
+            [d_xy, 1.0 + d_yy, d_yz],
+            [d_xz, d_yz, 1.0 - d_xx - d_yy],
+        ]
+    )
+    return a, np.array([p, q, r]), c
+
+
+def quadric_to_theta(a: np.ndarray, b: np.ndarray, c: float) -> np.ndarray:
+    """theta of a quadric (A, b, c); the quadric is rescaled to trace(A) = 3."""
+    k = 3.0 / float(np.trace(a))
+    a, b, c = a * k, np.asarray(b) * k, c * k
+    return np.array(
+        [a[0, 0] - 1.0, a[1, 1] - 1.0, a[0, 1], a[0, 2], a[1, 2], b[0], b[1], b[2], c]
+    )
+
+
+def subspace(model: FitModel) -> np.ndarray:
+    """Basis S (9, k) with theta = S phi for each fit model.
+
+    ELLIPSOID: all 9 coefficients. PLANE: D has only a horizontal part
+    (d_xz = d_yz = 0, d_yy = -d_xx so A_zz = 1): 6 coefficients. SPHERE: D = 0: 4.
+    """
+    eye = np.eye(N_THETA)
+    if model is FitModel.ELLIPSOID:
+        return eye
+    if model is FitModel.SPHERE:
+        return eye[:, 5:]
+    horiz = np.zeros((N_THETA, 1))
+    horiz[0, 0], horiz[1, 0] = 1.0, -1.0
+    return np.hstack([horiz, eye[:, 2:3], eye[:, 5:]])
+
+
+def solve(z: np.ndarray, model: FitModel) -> tuple[np.ndarray, np.ndarray, float]:
+    """Least-squares theta in a model's subspace from the augmented information Z.
+
+    Returns (theta (9,), reduced information (k, k), minimum cost). Raises
+    numpy.linalg.LinAlgError when the reduced information is singular.
+    """
+    s = subspace(model)
+    zff = s.T @ z[:N_THETA, :N_THETA] @ s
+    zf1 = s.T @ z[:N_THETA, N_THETA]
+    chol = np.linalg.cholesky(zff)
+    phi = -np.linalg.solve(chol.T, np.linalg.solve(chol, zf1))
+    cost = float(z[N_THETA, N_THETA] + zf1 @ phi)
+    return s @ phi, zff, max(cost, 0.0)
+
+
+def ellipsoid_from_theta(
+    theta: np.ndarray, x0: np.ndarray, scale: float
+) -> tuple[Ellipsoid | None, str]:
+    """The raw-space ellipsoid of theta, or (None, reason) when it is not one.
+
+    Positive definiteness of A is checked by Cholesky; the implied radius^2 must
+    be positive.
+    """
+    a, b, c = theta_to_quadric(theta)
+    if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b)) and np.isfinite(c)):
+        return None, "not finite"
+    try:
+        np.linalg.cholesky(a)
+    except np.linalg.LinAlgError:
+        eig = np.linalg.eigvalsh(a)
+        eig_text = np.array2string(eig, precision=3)
+        return None, f"not positive definite (eigenvalues of A {eig_text})"
+    center_u = -np.linalg.solve(a, b)
+    rho2 = float(center_u @ a @ center_u - c)
+    if not rho2 > 0:
+        return None, f"radius not positive (implied radius^2 {rho2:.3g})"
+    center = np.asarray(x0, dtype=float) + scale * center_u
+    return Ellipsoid(center, a / (scale * scale * rho2)), ""
+
+
+def ellipsoid_to_theta(e: Ellipsoid, x0: np.ndarray, scale: float) -> np.ndarray:
+    """theta (normalised coordinates x0, scale) of a raw-space ellipsoid."""
+    cu = (e.center - np.asarray(x0, dtype=float)) / scale
+    a = e.shape * scale * scale
+    b = -a @ cu
+    c = float(cu @ a @ cu) - 1.0
+    return quadric_to_theta(a, b, c)
+
+
+# Fixed well-spread points used to express one normalisation in another.
+_PROBE = np.random.default_rng(12345).uniform(-1.0, 1.0, size=(24, 3))
+
+
+def renormalisation(
+    x0_old: np.ndarray, s_old: float, x0_new: np.ndarray, s_new: float
+) -> np.ndarray:
+    """Matrix L (10, 10) with psi(u_old) = L psi(u_new) for the same raw point.
+
+    The augmented information transforms as Z_new = L^-1 Z_old L^-T (psi is a
+    basis of quadratic polynomials, so the map is linear and exact).
+    """
+    x = np.asarray(x0_new, dtype=float) + s_new * _PROBE
+    p_old = design((x - np.asarray(x0_old, dtype=float)) / s_old)
+    p_new = design(_PROBE)
+    sol, *_ = np.linalg.lstsq(p_new, p_old, rcond=None)
+    return sol.T
+
+
+def transform_information(z: np.ndarray, lmat: np.ndarray) -> np.ndarray:
+    """Z_new = L^-1 Z L^-T, kept symmetric."""
+    li = np.linalg.inv(lmat)
+    zn = li @ z @ li.T
+    return 0.5 * (zn + zn.T)

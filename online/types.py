@@ -1,0 +1,189 @@
+"""Typed values that cross the boundary of ``online/``.
+
+Everything here is a small frozen dataclass or an enum. Arrays held by these
+classes are made read-only copies, so a value handed to a transport or a viewer
+cannot be changed behind the estimator's back.
+
+Frames and units follow ``CONVENTIONS.md``: body frame FRD, raw magnetometer
+values in the sensor's own unit ("raw"), accelerometer values as specific force
+in m/s^2.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+class InvalidSample(ValueError):
+    """A sample that cannot be used (wrong shape, NaN or infinite values)."""
+
+
+class CalibrationError(ValueError):
+    """A calibration record or matrix that is not usable."""
+
+
+class EstimatorState(enum.StrEnum):
+    """Estimator state after the latest evaluation.
+
+    COLLECTING: not enough samples or sphere coverage for any model yet.
+    CONVERGING: a model is supported by the coverage, but its information is not
+        yet well conditioned enough to accept it.
+    ACCEPTED: a calibration is in force (it may be a fallback model).
+    REJECTED: the latest candidate failed a hard gate (not positive definite,
+        radius not positive, fit error too high) and no calibration is in force.
+    """
+
+    COLLECTING = "collecting"
+    CONVERGING = "converging"
+    ACCEPTED = "accepted"
+    REJECTED = "rejected"
+
+
+class FitModel(enum.StrEnum):
+    """Which part of the error model a fit estimates.
+
+    ELLIPSOID: offset and full 3x3 compensation (9 degrees of freedom).
+    PLANE: offset and the horizontal (x-y) soft iron; the z row and column keep
+        the nominal (sphere) shape. Used when the vehicle only turns level.
+    SPHERE: offset only (hard iron), compensation is a scalar.
+    """
+
+    ELLIPSOID = "ellipsoid"
+    PLANE = "plane"
+    SPHERE = "sphere"
+
+
+class Reason(enum.StrEnum):
+    """Why the latest evaluation ended as it did (the detail is in the message)."""
+
+    ACCEPTED = "accepted"
+    KEPT_CURRENT = "kept current calibration"
+    TOO_FEW_SAMPLES = "too few samples"
+    LOW_COVERAGE = "low coverage"
+    NOT_POSITIVE_DEFINITE = "not positive definite"
+    RADIUS_NOT_POSITIVE = "radius not positive"
+    ILL_CONDITIONED = "ill conditioned"
+    FIT_ERROR_TOO_HIGH = "fit error too high"
+    NOT_FINITE = "not finite"
+    WARM_START = "warm start"
+    FIELD_CHANGED = "field changed"
+
+
+@dataclass(frozen=True, slots=True)
+class Ellipsoid:
+    """The ellipsoid ``(x - center)^T shape (x - center) = 1`` in raw units.
+
+    ``shape`` is symmetric positive definite; its eigenvalues are 1/semi-axis^2.
+    """
+
+    center: np.ndarray
+    shape: np.ndarray
+
+    def __post_init__(self) -> None:
+        c = np.array(self.center, dtype=float).reshape(3)
+        s = np.array(self.shape, dtype=float).reshape(3, 3)
+        s = 0.5 * (s + s.T)
+        c.setflags(write=False)
+        s.setflags(write=False)
+        object.__setattr__(self, "center", c)
+        object.__setattr__(self, "shape", s)
+
+    @property
+    def semi_axes(self) -> np.ndarray:
+        """Semi-axis lengths in raw units, ascending order of eigenvalue."""
+        return 1.0 / np.sqrt(np.linalg.eigvalsh(self.shape))
+
+    @property
+    def mean_radius(self) -> float:
+        """Geometric mean of the semi-axes (raw units)."""
+        return float(np.linalg.det(self.shape) ** (-1.0 / 6.0))
+
+
+@dataclass(frozen=True, slots=True)
+class SeedModel:
+    """The paper's parameters: raw = K h + g, K = diag(kx, ky, kz) N(alpha, beta, gamma).
+
+    kx, ky, kz are in raw units per unit of field strength (for example V/nT, or
+    counts/uT); the angles are in degrees.
+    """
+
+    kx: float
+    ky: float
+    kz: float
+    alpha_deg: float
+    beta_deg: float
+    gamma_deg: float
+
+
+@dataclass(frozen=True, slots=True)
+class FitQuality:
+    """Gate figures of a fit.
+
+    samples: samples that went into the fit (effective count with forgetting).
+    coverage: fraction of sphere-grid cells holding data, 0..1.
+    fit_error: relative RMS of |corrected| / F - 1 over the fitted data.
+    condition: condition number of the scaled information of the fitted model.
+    """
+
+    samples: int
+    coverage: float
+    fit_error: float
+    condition: float
+    positive_definite: bool
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Calibration:
+    """A calibration: ``corrected = matrix @ (raw - offset)``.
+
+    offset: (3,) raw units, sensor frame. matrix: (3, 3) maps raw units to the
+    unit of ``field_strength``. ``convention`` is "symmetric" (symmetric square
+    root) or "seed" (the paper's K^-1). ``heading_uncertainty_deg`` is the 1-sigma
+    heading error this calibration is estimated to leave (None when unknown).
+    """
+
+    offset: np.ndarray
+    matrix: np.ndarray
+    field_strength: float
+    units: str
+    convention: str
+    seed_model: SeedModel
+    quality: FitQuality
+    model: FitModel = FitModel.ELLIPSOID
+    heading_uncertainty_deg: float | None = None
+    created: str | None = None
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        off = np.array(self.offset, dtype=float).reshape(3)
+        mat = np.array(self.matrix, dtype=float).reshape(3, 3)
+        if not (np.all(np.isfinite(off)) and np.all(np.isfinite(mat))):
+            raise CalibrationError("calibration offset/matrix contain NaN or infinity")
+        if not np.isfinite(self.field_strength) or self.field_strength <= 0:
+            raise CalibrationError(
+                f"field_strength must be a positive number, got {self.field_strength!r}"
+            )
+        if abs(np.linalg.det(mat)) < 1e-300:
+            raise CalibrationError("calibration matrix is singular")
+        if self.convention not in ("symmetric", "seed"):
+            raise CalibrationError(
+                f"convention must be 'symmetric' or 'seed', got {self.convention!r}"
+            )
+        off.setflags(write=False)
+        mat.setflags(write=False)
+        object.__setattr__(self, "offset", off)
+        object.__setattr__(self, "matrix", mat)
+
+    def apply(self, raw: np.ndarray) -> np.ndarray:
+        """Correct raw samples, (3,) or (N, 3) raw units -> field in ``units``."""
+        raw = np.asarray(raw, dtype=float)
+        return (raw - self.offset) @ self.matrix.T
+
+    @property
+    def ellipsoid(self) -> Ellipsoid:
+        """The raw-space ellipsoid this calibration maps onto the sphere of radius F."""
+        shape = self.matrix.T @ self.matrix / self.field_strength**2
+        return Ellipsoid(self.offset, shape)
