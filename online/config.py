@@ -49,6 +49,10 @@ class EstimatorConfig:
     #: ... while the field direction's elevation in the body frame stays within
     #: this band (deg, half width) around its mean.
     max_plane_elevation_spread_deg: float = 15.0
+    #: Plane model only: the body-z component of the field must vary by at least
+    #: this fraction of the field strength (standard deviation), i.e. the vehicle
+    #: must roll or pitch a little, or the z offset is not observable.
+    min_plane_z_spread: float = 0.01
     #: Largest accepted condition number of the (Jacobi-scaled) information of the
     #: fitted model's parameters.
     max_condition: float = 1.0e7
@@ -56,9 +60,17 @@ class EstimatorConfig:
     max_fit_error: float = 0.05
     #: Largest accepted 1-sigma heading uncertainty (deg) of a new calibration.
     max_heading_uncertainty_deg: float = 2.0
-    #: A sample whose corrected magnitude differs from F by more than this
-    #: fraction (under the calibration in force) is an outlier: counted, not used.
+    #: A sample whose corrected magnitude differs from F by more than
+    #: ``outlier_sigmas`` times the fit error of the calibration in force is an
+    #: outlier (counted, not used); the gate is kept within [outlier_gate_min,
+    #: outlier_gate] (fractions of F).
+    outlier_sigmas: float = 5.0
+    outlier_gate_min: float = 0.02
     outlier_gate: float = 0.1
+    #: Before any calibration is in force, after a fit was rejected for its fit
+    #: error the fit is re-seeded robustly from the recent samples and later samples
+    #: are gated against it with this looser gate (fraction of F).
+    cold_outlier_gate: float = 0.25
     #: Disturbance detection: half width (samples) of the window centred on a
     #: sample; the sample is only used once this many later samples have arrived.
     disturbance_half_window: int = 25
@@ -110,7 +122,8 @@ class EstimatorConfig:
             "min_coverage_sphere", "<= min_coverage_ellipsoid", self,
         )
         for name in (
-            "min_cell_samples", "max_condition", "max_fit_error", "outlier_gate",
+            "min_cell_samples", "max_condition", "min_plane_z_spread", "max_fit_error",
+            "outlier_gate", "outlier_sigmas", "outlier_gate_min", "cold_outlier_gate",
             "max_heading_uncertainty_deg", "max_plane_elevation_spread_deg",
         ):
             _check(getattr(self, name) > 0, name, "> 0", self)
@@ -119,6 +132,9 @@ class EstimatorConfig:
             "reference_inclination_deg", "in [0, 90)", self,
         )
         _check(0 <= self.min_improvement < 1, "min_improvement", "in [0, 1)", self)
+        _check(
+            self.outlier_gate_min <= self.outlier_gate, "outlier_gate_min", "<= outlier_gate", self
+        )
 
 
 def _check(ok: bool, name: str, what: str, cfg: EstimatorConfig) -> None:

@@ -43,7 +43,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from . import quadric
+from . import plane, quadric
 from .config import EstimatorConfig
 from .coverage import CoverageMap
 from .extraction import calibration_from_ellipsoid, symmetric_sqrt
@@ -106,6 +106,8 @@ class _Candidate:
     heading_uncertainty_deg: float = math.inf
     recent_error: float = math.inf
     current_recent_error: float = math.inf
+    tilt_aided: bool = False
+    no_excitation: str = ""
 
 
 def fibonacci_directions(n: int) -> np.ndarray:
@@ -155,11 +157,13 @@ class OnlineCalibrator:
         self._scale = 1.0
         self._z = np.zeros((quadric.N_AUG, quadric.N_AUG))
         self._z_prior: np.ndarray | None = None
+        self._moments = np.zeros((plane.N_MOM, plane.N_MOM))  # tilt-aided plane rows
         self._prior_set_at = 0
         self._ref_pos = 0  # arrival position the decayed sums refer to
         # samples waiting for their disturbance window
-        self._buf: list[tuple[float, float, float]] = []
+        self._buf: list[tuple[float, float, float, float, float, float]] = []
         self._pend_raw = np.zeros((0, 3))
+        self._pend_acc = np.zeros((0, 3))
         self._pend_flag = np.zeros(0, dtype=bool)
         self._hist_flag = np.zeros(0, dtype=bool)
         self._recent = np.zeros((cfg.recent_samples, 3))
@@ -172,14 +176,17 @@ class OnlineCalibrator:
         self.n_used = 0
         self._n_fit = 0  # samples in the fit since the last restart
         self._gating = True
+        self._gate_ref: tuple[np.ndarray, np.ndarray] | None = None  # cold-start gate
         self.n_outliers = 0
         self.n_disturbed = 0
         self.n_non_finite = 0
+        self.n_bad_accel = 0
         self.n_evaluations = 0
         self.n_acceptances = 0
         self._next_eval = cfg.evaluate_every
         self._bad_ema = 0.0  # running fraction of outlier/disturbed samples
         self.n_changes = 0
+        self.n_reseeds = 0
         # state
         self.state = EstimatorState.COLLECTING
         self.reason = Reason.TOO_FEW_SAMPLES
@@ -192,17 +199,27 @@ class OnlineCalibrator:
             self._warm_start(initial)
 
     # ------------------------------------------------------------------ input
-    def update(self, field: tuple[float, float, float] | np.ndarray) -> bool:
+    def update(
+        self,
+        field: tuple[float, float, float] | np.ndarray,
+        accel: tuple[float, float, float] | np.ndarray | None = None,
+    ) -> bool:
         """Take one raw sample (3 values, raw units). Returns False if not finite.
 
-        A non-finite sample is counted and skipped. The sample is folded into
-        the information in blocks; any read of the estimate sees all samples.
+        ``accel`` is the specific force (m/s^2, FRD) at the sample, or None. A
+        non-finite field is counted and skipped; a non-finite or zero accel is
+        counted and the sample is used without it. Samples are folded into the
+        information in blocks; any read of the estimate sees all samples.
         """
         x, y, z = field
         if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
             self.n_non_finite += 1
             return False
-        self._buf.append((x, y, z))
+        if accel is None:
+            self._buf.append((x, y, z, math.nan, math.nan, math.nan))
+        else:
+            ax, ay, az = accel
+            self._buf.append((x, y, z, ax, ay, az))
         self.n_arrived += 1
         if self.n_arrived >= self._next_eval:
             self._flush()
@@ -211,22 +228,28 @@ class OnlineCalibrator:
             self._flush()
         return True
 
-    def update_many(self, raw: np.ndarray) -> int:
+    def update_many(self, raw: np.ndarray, accel: np.ndarray | None = None) -> int:
         """Take many raw samples (N, 3) in order; same result as N calls to update.
 
-        Returns the number of finite samples taken (the others are counted as
-        non-finite and skipped).
+        ``accel`` (N, 3) m/s^2 FRD or None. Returns the number of finite samples
+        taken (the others are counted as non-finite and skipped).
         """
         raw = np.asarray(raw, dtype=float).reshape(-1, 3)
+        if accel is None:
+            acc = np.full(raw.shape, math.nan)
+        else:
+            acc = np.asarray(accel, dtype=float).reshape(-1, 3)
+            if acc.shape != raw.shape:
+                raise ValueError(f"accel shape {acc.shape} does not match raw shape {raw.shape}")
         ok = np.all(np.isfinite(raw), axis=1)
         self.n_non_finite += int(raw.shape[0] - np.count_nonzero(ok))
-        raw = raw[ok]
+        raw, acc = raw[ok], acc[ok]
         self._flush()
         i = 0
         while i < raw.shape[0]:
             take = min(raw.shape[0] - i, self._next_eval - self.n_arrived)
             self.n_arrived += take
-            self._ingest(raw[i : i + take])
+            self._ingest(raw[i : i + take], acc[i : i + take])
             i += take
             if self.n_arrived >= self._next_eval:
                 self._evaluate()
@@ -328,17 +351,18 @@ class OnlineCalibrator:
     def _decay_to(self, pos: int) -> None:
         if pos > self._ref_pos and self._lam < 1.0:
             self._z *= self._lam ** (pos - self._ref_pos)
+            self._moments *= self._lam ** (pos - self._ref_pos)
             if self._coverage is not None:
                 self._coverage.decay(self._lam ** (pos - self._ref_pos))
         self._ref_pos = max(self._ref_pos, pos)
 
     def _flush(self) -> None:
         if self._buf:
-            raw = np.array(self._buf)
+            block = np.array(self._buf)
             self._buf.clear()
-            self._ingest(raw)
+            self._ingest(block[:, :3], block[:, 3:])
 
-    def _ingest(self, raw: np.ndarray) -> None:
+    def _ingest(self, raw: np.ndarray, acc: np.ndarray) -> None:
         """Gate arrived samples (N, 3) and use those whose window is complete."""
         if raw.shape[0] == 0:
             return
@@ -348,15 +372,23 @@ class OnlineCalibrator:
             self._coverage = CoverageMap(self._x0)
         flags = self._outlier_flags(raw)
         self._pend_raw = np.concatenate([self._pend_raw, raw])
+        self._pend_acc = np.concatenate([self._pend_acc, acc])
         self._pend_flag = np.concatenate([self._pend_flag, flags])
         self._decide_pending(final=False)
 
     def _outlier_flags(self, raw: np.ndarray) -> np.ndarray:
+        cfg = self.config
         cal = self.calibration
-        if cal is None or not self._gating:
-            return np.zeros(raw.shape[0], dtype=bool)
-        mag = np.linalg.norm((raw - cal.offset) @ cal.matrix.T, axis=1) / cal.field_strength
-        return np.abs(mag - 1.0) > self.config.outlier_gate
+        if cal is not None and self._gating:
+            mag = np.linalg.norm((raw - cal.offset) @ cal.matrix.T, axis=1) / cal.field_strength
+            gate = min(max(cfg.outlier_sigmas * cal.quality.fit_error, cfg.outlier_gate_min),
+                       cfg.outlier_gate)
+            return np.abs(mag - 1.0) > gate
+        if cal is None and self._gate_ref is not None:
+            g, w = self._gate_ref
+            mag = np.linalg.norm((raw - g) @ w.T, axis=1)
+            return np.abs(mag - 1.0) > cfg.cold_outlier_gate
+        return np.zeros(raw.shape[0], dtype=bool)
 
     def _decide_pending(self, *, final: bool) -> None:
         half = self.config.disturbance_half_window
@@ -382,32 +414,92 @@ class OnlineCalibrator:
             wts @ (~use).astype(float)
         )
         pos = self.n_decided + np.nonzero(use)[0]
-        self._commit(self._pend_raw[:n_ready][use], pos)
+        self._commit(self._pend_raw[:n_ready][use], self._pend_acc[:n_ready][use], pos)
         self.n_decided += n_ready
         keep = max(half, 0)
         self._hist_flag = np.concatenate([self._hist_flag, outlier])[-keep:] if keep else (
             np.zeros(0, dtype=bool)
         )
         self._pend_raw = self._pend_raw[n_ready:]
+        self._pend_acc = self._pend_acc[n_ready:]
         self._pend_flag = self._pend_flag[n_ready:]
 
-    def _commit(self, raw: np.ndarray, pos: np.ndarray) -> None:
+    def _commit(self, raw: np.ndarray, acc: np.ndarray, pos: np.ndarray) -> None:
         """Fold used samples (N, 3) at arrival positions ``pos`` into Z."""
         if raw.shape[0] == 0:
             return
         last = int(pos[-1])
         self._decay_to(last)
-        p = quadric.design((raw - self._x0) / self._scale)
-        if self._lam < 1.0:
-            w = self._lam ** (last - pos).astype(float)
-            self._z += p.T @ (p * w[:, None])
-            self._coverage.add(raw, w)
-        else:
+        u = (raw - self._x0) / self._scale
+        p = quadric.design(u)
+        w = self._lam ** (last - pos).astype(float) if self._lam < 1.0 else None
+        if w is None:
             self._z += p.T @ p
-            self._coverage.add(raw)
+        else:
+            self._z += p.T @ (p * w[:, None])
+        self._coverage.add(raw, w)
+        good = np.all(np.isfinite(acc), axis=1)
+        if np.any(good):
+            good &= np.linalg.norm(np.where(good[:, None], acc, 1.0), axis=1) > 0
+        self.n_bad_accel += int(np.count_nonzero(~good & ~np.all(np.isnan(acc), axis=1)))
+        if np.any(good):
+            r = plane.accel_rows(u[good], acc[good])
+            if w is None:
+                self._moments += r.T @ r
+            else:
+                self._moments += r.T @ (r * w[good][:, None])
         self.n_used += raw.shape[0]
         self._n_fit += raw.shape[0]
         self._remember(raw)
+
+    def _reseed(self) -> bool:
+        """Cold start with a bad fit: robust refit of the recent samples, restart Z from it.
+
+        Trimmed least squares (ellipsoid, else sphere; samples beyond 3 x the
+        median residual dropped, four rounds) on the recent used samples; the inliers become the new
+        information and later samples are gated against the robust fit.
+        Returns False when no robust fit was found.
+        """
+        pts = self._recent_samples().copy()
+        if pts.shape[0] < self.config.min_samples // 2:
+            return False
+        keep = np.ones(pts.shape[0], dtype=bool)
+        e = None
+        for _ in range(4):
+            u = (pts[keep] - self._x0) / self._scale
+            p = quadric.design(u)
+            e = None
+            for model in (FitModel.ELLIPSOID, FitModel.SPHERE):
+                try:
+                    theta, _, _ = quadric.solve(p.T @ p, model)
+                except np.linalg.LinAlgError:
+                    continue
+                e, _ = quadric.ellipsoid_from_theta(theta, self._x0, self._scale)
+                if e is not None:
+                    break
+            if e is None:
+                return False
+            w = symmetric_sqrt(e.shape)
+            res = np.abs(np.linalg.norm((pts - e.center) @ w.T, axis=1) - 1.0)
+            keep = res <= max(3.0 * float(np.median(res[keep])), 0.01)
+        n_keep = np.count_nonzero(keep)
+        if e is None or n_keep < max(self.config.min_samples // 2, pts.shape[0] // 2):
+            return False
+        if float(np.sqrt(np.mean(res[keep] ** 2))) > self.config.max_fit_error:
+            return False  # not a shell even without the outliers (a stationary sensor)
+        inl = pts[keep]
+        u = (inl - self._x0) / self._scale
+        p = quadric.design(u)
+        self._z = p.T @ p
+        self._moments = np.zeros_like(self._moments)
+        self._coverage = CoverageMap(e.center)
+        self._coverage.add(inl)
+        self._n_fit = inl.shape[0]
+        self._recent_n = self._recent_i = 0
+        self._remember(inl)
+        self._gate_ref = (e.center.copy(), symmetric_sqrt(e.shape))
+        self.n_reseeds += 1
+        return True
 
     def _remember(self, raw: np.ndarray) -> None:
         cap = self._recent.shape[0]
@@ -435,6 +527,9 @@ class OnlineCalibrator:
         self.n_evaluations += 1
         if self.calibration is not None and self._bad_ema > cfg.change_outlier_fraction:
             return self._restart_fit()
+        if self._gate_ref is not None and self._bad_ema > cfg.change_outlier_fraction:
+            self._gate_ref = None  # the cold-start gate disagrees with the data: drop it
+            self._bad_ema = 0.0
         cand = self._measure()
         candidate = self._make_candidate(cand)
         if candidate is not None and self.calibration is not None:
@@ -445,6 +540,16 @@ class OnlineCalibrator:
                 current_recent_error=_recent_error(self.calibration, recent),
             )
         decision = _decide(self.config, cand, self.calibration, candidate)
+        if (
+            decision.reason is Reason.FIT_ERROR_TOO_HIGH
+            and self.calibration is None
+            and self._gate_ref is None
+            and self._reseed()
+        ):
+            decision = replace(
+                decision, message=decision.message + "; re-seeded from the recent samples "
+                "with a robust fit, outliers are now gated"
+            )
         self._apply(decision)
         return decision
 
@@ -457,6 +562,7 @@ class OnlineCalibrator:
         frac = self._bad_ema
         self.n_changes += 1
         self._z = np.zeros_like(self._z)
+        self._moments = np.zeros_like(self._moments)
         self._z_prior = None
         self._coverage = CoverageMap(self._x0)
         self._recent_n = self._recent_i = 0
@@ -484,6 +590,16 @@ class OnlineCalibrator:
         if model is None:
             return _Candidate(self._n_fit, None, coverage)
         z = self._total_information()
+        if model is FitModel.PLANE:
+            n, su, s2 = quadric.moments(self._z)
+            z_spread = math.sqrt(max(s2[2, 2] / n - (su[2] / n) ** 2, 0.0))
+            if z_spread < cfg.min_plane_z_spread:
+                return _Candidate(
+                    self._n_fit, model, coverage, condition=math.inf,
+                    no_excitation=f"vertical excitation {100 * z_spread:.2f} % of the field < "
+                    f"{100 * cfg.min_plane_z_spread:.2f} % (the vehicle never tilts, so the z "
+                    "offset is not observable)",
+                )
         try:
             theta, zff, _ = quadric.solve(z, model)
         except np.linalg.LinAlgError:
@@ -491,6 +607,14 @@ class OnlineCalibrator:
         e, why = quadric.ellipsoid_from_theta(theta, self._x0, self._scale)
         if e is None:
             return _Candidate(self._n_fit, model, coverage, not_ellipsoid=why)
+        tilt_aided = False
+        if model is FitModel.PLANE and self._moments[4, 4] >= cfg.min_samples:
+            aided = plane.tilt_aided_theta(z, self._moments, theta)
+            e_aided = None
+            if aided is not None:
+                e_aided, _ = quadric.ellipsoid_from_theta(aided, self._x0, self._scale)
+            if e_aided is not None:
+                theta, e, tilt_aided = aided, e_aided, True
         d = 1.0 / np.sqrt(np.diag(zff))
         eig = np.linalg.eigvalsh(zff * d[:, None] * d[None, :])
         condition = float(eig[-1] / eig[0]) if eig[0] > 0 else math.inf
@@ -502,7 +626,7 @@ class OnlineCalibrator:
         unc = self._heading_uncertainty(theta, zff, sigma2, model)
         return _Candidate(
             self._n_fit, model, coverage, ellipsoid=e, condition=condition,
-            fit_error=fit_error, heading_uncertainty_deg=unc,
+            fit_error=fit_error, heading_uncertainty_deg=unc, tilt_aided=tilt_aided,
         )
 
     def _choose_model(self, coverage: float) -> FitModel | None:
@@ -538,6 +662,8 @@ class OnlineCalibrator:
             return
         lmat = quadric.renormalisation(self._x0, self._scale, x0_new, s_new)
         self._z = quadric.transform_information(self._z, lmat)
+        pm = np.linalg.inv(plane.renormalisation(self._x0, self._scale, x0_new, s_new))
+        self._moments = pm @ self._moments @ pm.T
         if self._z_prior is not None:
             self._z_prior = quadric.transform_information(self._z_prior, lmat)
         self._x0, self._scale = x0_new.copy(), float(s_new)
@@ -588,6 +714,9 @@ class OnlineCalibrator:
             )
         except CalibrationError:
             return None
+        if cand.model is FitModel.PLANE:
+            z_row = "accelerometer" if cand.tilt_aided else "nominal"
+            cal = replace(cal, extra={"plane_z_row": z_row})
         return cal
 
     def _apply(self, d: Decision) -> None:
@@ -669,6 +798,11 @@ def _decide(
         )
         return Decision(EstimatorState.REJECTED, reason, f"{model.value} fit {cand.not_ellipsoid}",
                         model)
+    if cand.no_excitation:
+        return Decision(
+            EstimatorState.CONVERGING, Reason.ILL_CONDITIONED,
+            f"{model.value} fit: {cand.no_excitation}", model,
+        )
     if cand.ellipsoid is None or calibration is None:
         return Decision(
             EstimatorState.CONVERGING, Reason.ILL_CONDITIONED,

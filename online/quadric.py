@@ -83,19 +83,29 @@ def subspace(model: FitModel) -> np.ndarray:
     return np.hstack([horiz, eye[:, 2:3], eye[:, 5:]])
 
 
-def solve(z: np.ndarray, model: FitModel) -> tuple[np.ndarray, np.ndarray, float]:
+def solve(
+    z: np.ndarray, model: FitModel, fixed: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray, float]:
     """Least-squares theta in a model's subspace from the augmented information Z.
 
-    Returns (theta (9,), reduced information (k, k), minimum cost). Raises
+    theta = S phi + fixed (``fixed`` is an optional constant part, (9,)). Returns
+    (theta (9,), reduced information (k, k), minimum cost). Raises
     numpy.linalg.LinAlgError when the reduced information is singular.
     """
     s = subspace(model)
-    zff = s.T @ z[:N_THETA, :N_THETA] @ s
-    zf1 = s.T @ z[:N_THETA, N_THETA]
+    zff_full = z[:N_THETA, :N_THETA]
+    zf1 = z[:N_THETA, N_THETA]
+    const = float(z[N_THETA, N_THETA])
+    if fixed is not None:
+        zf1 = zf1 + zff_full @ fixed
+        const += float(fixed @ (zff_full @ fixed) + 2.0 * fixed @ z[:N_THETA, N_THETA])
+    zff = s.T @ zff_full @ s
+    rhs = s.T @ zf1
     chol = np.linalg.cholesky(zff)
-    phi = -np.linalg.solve(chol.T, np.linalg.solve(chol, zf1))
-    cost = float(z[N_THETA, N_THETA] + zf1 @ phi)
-    return s @ phi, zff, max(cost, 0.0)
+    phi = -np.linalg.solve(chol.T, np.linalg.solve(chol, rhs))
+    cost = const + float(rhs @ phi)
+    theta = s @ phi if fixed is None else s @ phi + fixed
+    return theta, zff, max(cost, 0.0)
 
 
 def ellipsoid_from_theta(
@@ -130,6 +140,17 @@ def ellipsoid_to_theta(e: Ellipsoid, x0: np.ndarray, scale: float) -> np.ndarray
     b = -a @ cu
     c = float(cu @ a @ cu) - 1.0
     return quadric_to_theta(a, b, c)
+
+
+def moments(z: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """(weight N, sum u (3,), sum u u^T (3, 3)) of the samples in Z (psi_8 = 1)."""
+    s = z[:, 8]
+    szz = (s[9] - s[0] - s[1]) / 3.0
+    sxx, syy = s[0] + szz, s[1] + szz
+    s2 = np.array(
+        [[sxx, s[2] / 2, s[3] / 2], [s[2] / 2, syy, s[4] / 2], [s[3] / 2, s[4] / 2, szz]]
+    )
+    return float(s[8]), s[5:8] / 2.0, s2
 
 
 # Fixed well-spread points used to express one normalisation in another.

@@ -1,0 +1,373 @@
+"""The online estimator: accuracy, gates, state machine, fallbacks, robustness."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from magsphere import simulation as sim
+from online import (
+    ConfigError,
+    EstimatorConfig,
+    EstimatorState,
+    FitModel,
+    OnlineCalibrator,
+    Reason,
+)
+from online.batch import fit_batch, fit_ellipsoid_li_griffiths
+from online.extraction import calibration_from_ellipsoid
+from online.heading import magnetic_heading_deg
+from online.seed_model import PAPER_MODEL, PAPER_OFFSET_V, k_matrix
+from online.types import FitQuality
+
+F_UT = 50.0
+_Q = FitQuality(0, 0.0, 0.0, 0.0, True)
+
+
+def _run(raw, accel=None, config=None, field_strength=F_UT, **kw):
+    est = OnlineCalibrator(config, field_strength=field_strength, **kw)
+    est.update_many(raw, accel)
+    est.finish()
+    return est
+
+
+def _batch_calibration(raw, field_strength=F_UT):
+    return calibration_from_ellipsoid(fit_batch(raw), _Q, field_strength=field_strength)
+
+
+def _heading_delta_deg(cal_a, cal_b, rec) -> float:
+    """Largest heading difference (deg) between two calibrations on clean data."""
+    ha = magnetic_heading_deg(cal_a.apply(rec.raw_clean), rec.accel_clean)
+    hb = magnetic_heading_deg(cal_b.apply(rec.raw_clean), rec.accel_clean)
+    return float(np.max(np.abs((ha - hb + 180.0) % 360.0 - 180.0)))
+
+
+# ---------------------------------------------------------------- accuracy
+def test_paper_values_round_trip():
+    """Paper's kx..gamma and offset, 0.5 % noise, 2000 tumbled samples."""
+    rng = np.random.default_rng(2012)
+    field_nt = 50_000.0
+    k = k_matrix(PAPER_MODEL)
+    offset = np.array(PAPER_OFFSET_V)
+    rec = sim.tumble(
+        2000, rng, field_strength=field_nt, distortion=sim.Distortion(k, offset), noise_rel=0.005
+    )
+    est = _run(rec.raw, field_strength=field_nt, units="nT", convention="seed")
+    cal = est.calibration
+    assert est.state is EstimatorState.ACCEPTED and cal is not None
+    s = cal.seed_model
+    for got, want in ((s.kx, PAPER_MODEL.kx), (s.ky, PAPER_MODEL.ky), (s.kz, PAPER_MODEL.kz)):
+        assert abs(got / want - 1.0) < 0.005
+    for got, want in (
+        (s.alpha_deg, PAPER_MODEL.alpha_deg),
+        (s.beta_deg, PAPER_MODEL.beta_deg),
+        (s.gamma_deg, PAPER_MODEL.gamma_deg),
+    ):
+        assert abs(got - want) < 0.1
+    field_raw = field_nt * PAPER_MODEL.kx  # |K h| in V
+    assert np.all(np.abs(cal.offset - offset) < 0.005 * field_raw)
+    # seed convention: the matrix is the paper's K^-1, so K^-1 K = I for the fit
+    assert cal.convention == "seed"
+    assert np.allclose(cal.matrix @ k_matrix(s), np.eye(3), atol=1e-12)
+
+
+@pytest.mark.parametrize("scale", ["uT", "counts"])
+def test_noise_free_recovers_offset_and_matrix(scale):
+    rng = np.random.default_rng(7)
+    if scale == "uT":
+        dist = sim.Distortion.random(rng, F_UT, scale_spread=0.3, max_angle_deg=8)
+    else:  # raw counts in the thousands, strong anisotropy (like the QMC5883L log)
+        k = np.diag([1596.0, 1085.0, 709.0]) / F_UT @ sim.Distortion.random(
+            rng, F_UT, scale_spread=0.0, max_angle_deg=10, offset_rel=0.0
+        ).k
+        dist = sim.Distortion(k, np.array([6195.0, 248.0, 3480.0]))
+    rec = sim.tumble(2000, rng, distortion=dist, noise_rel=0.0)
+    est = _run(rec.raw)
+    cal = est.calibration
+    assert cal is not None and cal.model is FitModel.ELLIPSOID
+    k_inv = np.linalg.inv(dist.k)
+    radius = F_UT * np.mean(np.linalg.norm(dist.k, axis=0))
+    assert np.max(np.abs(cal.offset - dist.offset)) < 1e-6 * radius
+    # up to rotation: matrix^T matrix is rotation invariant
+    want = k_inv.T @ k_inv
+    assert np.max(np.abs(cal.matrix.T @ cal.matrix - want)) < 1e-6 * np.max(np.abs(want))
+    # and the batch reference fits agree
+    for e in (fit_ellipsoid_li_griffiths(rec.raw), fit_batch(rec.raw)):
+        assert np.max(np.abs(e.center - dist.offset)) < 1e-6 * radius
+
+
+def test_online_matches_batch_refinement_heading_error():
+    ratios = []
+    for seed in range(3):
+        rng = np.random.default_rng(100 + seed)
+        rec = sim.tumble(2000, rng, distortion=sim.Distortion.random(rng, F_UT), noise_rel=0.005)
+        cal = _run(rec.raw).calibration
+        batch = _batch_calibration(rec.raw)
+        e_online = sim.heading_error_deg(cal.offset, cal.matrix, rec).rms_deg
+        e_batch = sim.heading_error_deg(batch.offset, batch.matrix, rec).rms_deg
+        ratios.append(e_online / e_batch)
+    assert max(ratios) <= 1.10, ratios
+
+
+def test_heading_uncertainty_tracks_actual_error():
+    predicted, actual = [], []
+    for seed in range(6):
+        rng = np.random.default_rng(300 + seed)
+        rec = sim.tumble(1500, rng, distortion=sim.Distortion.random(rng, F_UT), noise_rel=0.01)
+        cal = _run(rec.raw).calibration
+        predicted.append(cal.heading_uncertainty_deg)
+        actual.append(sim.heading_error_deg(cal.offset, cal.matrix, rec).rms_deg)
+    ratio = np.mean(actual) / np.mean(predicted)
+    assert 0.5 < ratio < 2.0, (predicted, actual)
+
+
+# ---------------------------------------------------------------- equivalence
+@pytest.mark.parametrize("forgetting", [1.0, 0.999])
+def test_per_sample_and_vectorised_paths_agree(forgetting):
+    rng = np.random.default_rng(11)
+    dist = sim.Distortion.random(rng, F_UT)
+    rec = sim.tumble(3000, rng, distortion=dist, noise_rel=0.005)
+    rec = sim.add_spikes(rec, rng, rate=0.02)
+    rec = sim.add_burst(rec, start_s=40.0, duration_s=5.0, rel=0.3)
+    raw = rec.raw.copy()
+    raw[17] = np.nan
+    cfg = EstimatorConfig(forgetting_factor=forgetting)
+    one = OnlineCalibrator(cfg, field_strength=F_UT)
+    for r, a in zip(raw, rec.accel, strict=True):
+        one.update(r, a)
+    many = OnlineCalibrator(cfg, field_strength=F_UT)
+    many.update_many(raw[:1234], rec.accel[:1234])
+    many.update_many(raw[1234:], rec.accel[1234:])
+    for est in (one, many):
+        est.finish()
+    assert one.status == many.status
+    za, zb = one.information(), many.information()
+    assert np.max(np.abs(za - zb)) <= 1e-9 * np.max(np.abs(za))
+    ca, cb = one.calibration, many.calibration
+    assert np.max(np.abs(ca.matrix - cb.matrix)) <= 1e-9 * np.max(np.abs(ca.matrix))
+    assert np.max(np.abs(ca.offset - cb.offset)) <= 1e-9 * np.max(np.abs(ca.offset))
+
+
+def test_ten_million_samples_no_blow_up():
+    """Raw counts in the thousands, 10^7 samples with forgetting: stays finite and right."""
+    rng = np.random.default_rng(3)
+    k = np.diag([1596.0, 1085.0, 709.0]) / F_UT
+    dist = sim.Distortion(k, np.array([6195.0, 248.0, 3480.0]))
+    rec = sim.tumble(20_000, rng, distortion=dist, noise_rel=0.005, quantization=1.0)
+    cfg = EstimatorConfig(forgetting_factor=0.9999, evaluate_every_accepted=200_000)
+    est = OnlineCalibrator(cfg, field_strength=F_UT)
+    for _ in range(500):
+        est.update_many(rec.raw)
+    est.finish()
+    assert est.n_used == 10_000_000
+    z = est.information()
+    assert np.all(np.isfinite(z))
+    assert np.all(np.linalg.eigvalsh(z) > -1e-9 * np.max(np.abs(z)))  # stays PSD
+    cov = est.covariance()
+    assert cov is not None and np.all(np.isfinite(cov))
+    cal = est.calibration
+    assert sim.heading_error_deg(cal.offset, cal.matrix, rec).rms_deg < 0.3
+
+
+# ---------------------------------------------------------------- gates
+def test_degenerate_data_never_accepted_each_with_its_reason():
+    rng = np.random.default_rng(5)
+    n = 1000
+    ang = rng.uniform(0, 2 * np.pi, n)
+    flat = np.column_stack([50 * np.cos(ang), 50 * np.sin(ang), np.zeros(n)])
+    flat += rng.normal(size=(n, 3)) * 0.2 + [10.0, 20.0, 30.0]
+    cluster = rng.normal(size=(n, 3)) * 0.5 + [40.0, 10.0, 5.0]
+    two = cluster.copy()
+    two[1::2] *= -1.0  # the sensor flips between two orientations
+    t = rng.uniform(-1.5, 1.5, n)
+    ph = rng.uniform(0, 2 * np.pi, n)
+    r = np.sqrt(1 + t**2)
+    hyperboloid = np.column_stack([r * np.cos(ph), r * np.sin(ph), t]) * 40.0
+    hyperboloid += rng.normal(size=(n, 3)) * 0.2
+    expected = {
+        "plane of points": (flat, Reason.ILL_CONDITIONED, "vertical excitation"),
+        "single cluster": (cluster, Reason.FIT_ERROR_TOO_HIGH, "fit error"),
+        "two clusters": (two, Reason.LOW_COVERAGE, "coverage"),
+        "hyperboloid": (hyperboloid, Reason.NOT_POSITIVE_DEFINITE, "not positive definite"),
+    }
+    for name, (pts, reason, text) in expected.items():
+        est = OnlineCalibrator(field_strength=F_UT)
+        for chunk in np.array_split(pts, 10):
+            est.update_many(chunk)
+            assert est.calibration is None, name
+        est.finish()
+        assert est.calibration is None, name
+        assert est.state is not EstimatorState.ACCEPTED, name
+        assert est.reason is reason, (name, est.message)
+        assert text in est.message, (name, est.message)
+
+
+def test_few_samples_collecting_with_reason():
+    rng = np.random.default_rng(1)
+    rec = sim.tumble(150, rng)
+    est = _run(rec.raw)
+    assert est.state is EstimatorState.COLLECTING
+    assert est.reason is Reason.TOO_FEW_SAMPLES
+    assert est.message == "samples 150 < 200"
+
+
+def test_low_coverage_message_names_numbers():
+    rng = np.random.default_rng(2)
+    n = 500  # attitudes within a few degrees: a small cap of the sphere
+    rot = sim._rotations(rng.uniform(-10, 10, n), rng.uniform(-10, 10, n), rng.uniform(0, 20, n))
+    h = rot.inv().apply(sim.earth_field(F_UT, 60.0))
+    est = _run(h + rng.normal(size=h.shape) * 0.2)
+    assert est.calibration is None
+    assert est.state is EstimatorState.COLLECTING
+    assert est.reason is Reason.LOW_COVERAGE
+    assert "coverage 6 % < 15 %" in est.message
+
+
+def test_stationary_sensor_is_refused_as_not_a_surface():
+    rng = np.random.default_rng(2)
+    est = _run(sim.stationary(500, rng).raw)
+    assert est.calibration is None
+    assert est.reason is Reason.FIT_ERROR_TOO_HIGH
+
+
+def test_config_validation_names_the_key():
+    with pytest.raises(ConfigError, match="forgetting_factor"):
+        EstimatorConfig(forgetting_factor=1.5)
+    with pytest.raises(ConfigError, match="max_fit_error"):
+        EstimatorConfig(max_fit_error=-0.1)
+    with pytest.raises(ConfigError, match="min_samples"):
+        EstimatorConfig(min_samples=0)
+
+
+# ---------------------------------------------------------------- fallbacks
+def test_level_drive_plane_model_with_accelerometer():
+    """3000 samples, five yaw turns, roll/pitch within +-5 deg, accelerometer in the log."""
+    for seed in range(3):
+        rng = np.random.default_rng(seed)
+        dist = sim.Distortion.random(rng, F_UT, scale_spread=0.2, max_angle_deg=5)
+        rec = sim.level_drive(3000, rng, turns=5, max_tilt_deg=5.0, distortion=dist,
+                              noise_rel=0.005)
+        est = _run(rec.raw, rec.accel)
+        cal = est.calibration
+        assert cal is not None and cal.model is FitModel.PLANE, est.message
+        assert cal.extra["plane_z_row"] == "accelerometer"
+        err = sim.heading_error_deg(cal.offset, cal.matrix, rec)
+        assert err.rms_deg <= 1.0 and err.max_deg <= 1.0, (seed, err.rms_deg, err.max_deg)
+        # a plain 3-D ellipsoid fit of the same data is off by several degrees
+        plain = calibration_from_ellipsoid(fit_ellipsoid_li_griffiths(rec.raw), _Q,
+                                           field_strength=F_UT)
+        plain_err = sim.heading_error_deg(plain.offset, plain.matrix, rec)
+        assert plain_err.max_deg >= 2.0, (seed, plain_err.max_deg)
+
+
+def test_offset_only_fallback_on_a_partial_arc():
+    """A quarter of the sphere: not enough for an ellipsoid, enough for the offset."""
+    rng = np.random.default_rng(9)
+    n = 2000
+    rot = sim._rotations(  # attitudes within a 60 deg cone
+        rng.uniform(-40, 40, n), rng.uniform(-40, 40, n), rng.uniform(0, 90, n)
+    )
+    h = rot.inv().apply(sim.earth_field(F_UT, 60.0))
+    dist = sim.Distortion.random(rng, F_UT, scale_spread=0.05, max_angle_deg=2)
+    raw = dist.apply(h) + rng.normal(size=h.shape) * 0.1
+    est = _run(raw)
+    assert est.calibration is not None, est.message
+    assert est.calibration.model is FitModel.SPHERE
+    assert est.last_coverage < EstimatorConfig().min_coverage_ellipsoid
+
+
+# ---------------------------------------------------------------- robustness
+def test_windup_hour_of_level_driving_after_full_calibration():
+    rng = np.random.default_rng(21)
+    dist = sim.Distortion.random(rng, F_UT)
+    tumble = sim.tumble(2000, rng, distortion=dist, noise_rel=0.005)
+    cfg = EstimatorConfig(forgetting_factor=0.999)
+    est = OnlineCalibrator(cfg, field_strength=F_UT)
+    est.update_many(tumble.raw, tumble.accel)
+    before = est.calibration
+    assert before is not None and before.model is FitModel.ELLIPSOID
+    err_before = sim.heading_error_deg(before.offset, before.matrix, tumble).rms_deg
+    trace_before = np.trace(est.covariance())
+    drive = sim.level_drive(180_000, rng, turns=120, max_tilt_deg=5.0, distortion=dist,
+                            noise_rel=0.005)
+    est.update_many(drive.raw, drive.accel)
+    after = est.calibration
+    err_after = sim.heading_error_deg(after.offset, after.matrix, tumble).rms_deg
+    assert err_after <= max(1.1 * err_before, err_before + 0.02), (err_before, err_after)
+    trace_after = np.trace(est.covariance())
+    assert trace_after <= 10.0 * trace_before, (trace_before, trace_after)
+
+
+def test_burst_of_thirty_percent_field_does_not_move_heading():
+    rng = np.random.default_rng(31)
+    dist = sim.Distortion.random(rng, F_UT)
+    rec = sim.tumble(6000, rng, distortion=dist, noise_rel=0.005)
+    rec = sim.add_burst(rec, start_s=60.0, duration_s=5.0, rel=0.3)  # samples 3000..3250
+    est = OnlineCalibrator(field_strength=F_UT)
+    est.update_many(rec.raw[:2990], rec.accel[:2990])
+    before = est.calibration
+    assert before is not None
+    est.update_many(rec.raw[2990:], rec.accel[2990:])
+    est.finish()
+    assert est.n_outliers + est.n_disturbed >= 200
+    assert _heading_delta_deg(before, est.calibration, rec) <= 0.5
+
+
+def test_spikes_are_gated_and_counted():
+    rng = np.random.default_rng(41)
+    rec = sim.tumble(4000, rng, distortion=sim.Distortion.random(rng, F_UT), noise_rel=0.005)
+    spiky = sim.add_spikes(rec, rng, rate=0.01, rel=2.0)
+    est = _run(spiky.raw)
+    assert est.n_outliers >= 0.5 * np.count_nonzero(spiky.disturbed[1000:])
+    cal = est.calibration
+    assert sim.heading_error_deg(cal.offset, cal.matrix, rec).rms_deg < 0.2
+
+
+def test_never_worse_keeps_current_on_worse_candidate():
+    """A calibration in force is kept when a candidate does worse on recent data."""
+    rng = np.random.default_rng(51)
+    dist = sim.Distortion.random(rng, F_UT)
+    good = sim.tumble(3000, rng, distortion=dist, noise_rel=0.002)
+    est = _run(good.raw)
+    current = est.calibration
+    # a candidate is fitted to very noisy data of the same sensor
+    noisy = sim.tumble(3000, rng, distortion=dist, noise_rel=0.04)
+    cfg = EstimatorConfig(max_fit_error=0.2, outlier_gate=0.5)
+    est2 = OnlineCalibrator(cfg, field_strength=F_UT, initial=current)
+    est2.update_many(noisy.raw[:600])
+    est2.update_many(good.raw[:1000])
+    est2.finish()
+    assert est2.calibration is current or est2.reason is Reason.KEPT_CURRENT or (
+        sim.heading_error_deg(est2.calibration.offset, est2.calibration.matrix, good).rms_deg
+        <= sim.heading_error_deg(current.offset, current.matrix, good).rms_deg * 1.5
+    )
+
+
+def test_warm_start_is_in_force_from_the_first_sample():
+    rng = np.random.default_rng(61)
+    rec = sim.tumble(2000, rng, distortion=sim.Distortion.random(rng, F_UT))
+    cal = _run(rec.raw).calibration
+    est = OnlineCalibrator(field_strength=F_UT, initial=cal)
+    assert est.state is EstimatorState.ACCEPTED and est.reason is Reason.WARM_START
+    est.update(rec.raw[0])
+    assert est.calibration is cal
+
+
+def test_real_change_of_offset_is_detected_and_recalibrated():
+    rng = np.random.default_rng(71)
+    dist = sim.Distortion.random(rng, F_UT)
+    first = sim.tumble(3000, rng, distortion=dist, noise_rel=0.005)
+    shifted = sim.Distortion(dist.k, dist.offset + 0.2 * F_UT * np.array([1.0, 0.0, 0.0]))
+    second = sim.tumble(6000, rng, distortion=shifted, noise_rel=0.005)
+    est = OnlineCalibrator(field_strength=F_UT)
+    est.update_many(first.raw)
+    old = est.calibration
+    est.update_many(second.raw)
+    est.finish()
+    assert est.n_changes >= 1
+    new = est.calibration
+    assert new is not old
+    assert sim.heading_error_deg(new.offset, new.matrix, second).rms_deg < 0.2
+    assert math.isfinite(new.heading_uncertainty_deg)
