@@ -30,8 +30,13 @@ class EstimatorConfig:
     prior_weight_samples: float = 2000.0
     #: Evaluate a candidate fit every this many samples while none is in force ...
     evaluate_every: int = 100
-    #: ... and every this many once a calibration is in force.
-    evaluate_every_accepted: int = 500
+    #: ... and every this many once a calibration is in force (change detection
+    #: runs at each of these) ...
+    evaluate_every_accepted: int = 1500
+    #: ... where a new candidate is only fitted once the effective sample count
+    #: grew by this fraction since the last one (a sample moves the fit by ~1/n, so
+    #: fitting more often only costs time). 0 fits at every evaluation.
+    evaluate_growth: float = 0.1
     #: Samples folded into the information matrix per block (a read always flushes).
     block_size: int = 64
     #: Fewest samples for any fit.
@@ -132,6 +137,7 @@ class EstimatorConfig:
             "reference_inclination_deg", "in [0, 90)", self,
         )
         _check(0 <= self.min_improvement < 1, "min_improvement", "in [0, 1)", self)
+        _check(self.evaluate_growth >= 0, "evaluate_growth", ">= 0", self)
         _check(
             self.outlier_gate_min <= self.outlier_gate, "outlier_gate_min", "<= outlier_gate", self
         )

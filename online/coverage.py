@@ -44,10 +44,17 @@ class CoverageMap:
         raw = np.asarray(raw, dtype=float).reshape(-1, 3)
         if raw.shape[0] == 0:
             return
-        w = np.ones(raw.shape[0]) if weights is None else np.asarray(weights, dtype=float)
+        n = self._weight.shape[0]
         idx = cell_index(raw - self.center, FINE_BANDS, FINE_SECTORS)
-        np.add.at(self._weight, idx, w)
-        np.add.at(self._sum, idx, raw * w[:, None])
+        if weights is None:
+            self._weight += np.bincount(idx, minlength=n)
+            for k in range(3):
+                self._sum[:, k] += np.bincount(idx, weights=raw[:, k], minlength=n)
+        else:
+            w = np.asarray(weights, dtype=float)
+            self._weight += np.bincount(idx, weights=w, minlength=n)
+            for k in range(3):
+                self._sum[:, k] += np.bincount(idx, weights=raw[:, k] * w, minlength=n)
 
     def decay(self, factor: float) -> None:
         """Multiply every weight by ``factor`` (forgetting)."""

@@ -58,6 +58,7 @@ from .types import (
 )
 
 _PRIOR_DIRECTIONS = 80
+_CHUNK = 1 << 16  # vectorised path: samples per block (stays in cache)
 
 
 @dataclass(frozen=True, slots=True)
@@ -187,6 +188,8 @@ class OnlineCalibrator:
         self._bad_ema = 0.0  # running fraction of outlier/disturbed samples
         self.n_changes = 0
         self.n_reseeds = 0
+        self._last_decision: Decision | None = None
+        self._n_fit_at_fit = 0
         # state
         self.state = EstimatorState.COLLECTING
         self.reason = Reason.TOO_FEW_SAMPLES
@@ -236,18 +239,20 @@ class OnlineCalibrator:
         """
         raw = np.asarray(raw, dtype=float).reshape(-1, 3)
         if accel is None:
-            acc = np.full(raw.shape, math.nan)
+            acc = np.broadcast_to(math.nan, raw.shape)
         else:
             acc = np.asarray(accel, dtype=float).reshape(-1, 3)
             if acc.shape != raw.shape:
                 raise ValueError(f"accel shape {acc.shape} does not match raw shape {raw.shape}")
-        ok = np.all(np.isfinite(raw), axis=1)
-        self.n_non_finite += int(raw.shape[0] - np.count_nonzero(ok))
-        raw, acc = raw[ok], acc[ok]
+        ok = np.isfinite(raw.sum(axis=1))  # NaN and inf propagate through the sum
+        n_bad = raw.shape[0] - int(np.count_nonzero(ok))
+        if n_bad:
+            self.n_non_finite += n_bad
+            raw, acc = raw[ok], acc[ok]
         self._flush()
         i = 0
         while i < raw.shape[0]:
-            take = min(raw.shape[0] - i, self._next_eval - self.n_arrived)
+            take = min(raw.shape[0] - i, self._next_eval - self.n_arrived, _CHUNK)
             self.n_arrived += take
             self._ingest(raw[i : i + take], acc[i : i + take])
             i += take
@@ -259,7 +264,7 @@ class OnlineCalibrator:
         """End of stream: use the samples still waiting for their window, evaluate."""
         self._flush()
         self._decide_pending(final=True)
-        return self._evaluate()
+        return self._evaluate(force=True)
 
     # -------------------------------------------------------------- reading
     @property
@@ -371,23 +376,23 @@ class OnlineCalibrator:
             self._scale = float(np.linalg.norm(raw[0])) or 1.0
             self._coverage = CoverageMap(self._x0)
         flags = self._outlier_flags(raw)
-        self._pend_raw = np.concatenate([self._pend_raw, raw])
-        self._pend_acc = np.concatenate([self._pend_acc, acc])
-        self._pend_flag = np.concatenate([self._pend_flag, flags])
+        if self._pend_raw.shape[0] == 0:
+            self._pend_raw, self._pend_acc, self._pend_flag = raw, acc, flags
+        else:
+            self._pend_raw = np.concatenate([self._pend_raw, raw])
+            self._pend_acc = np.concatenate([self._pend_acc, acc])
+            self._pend_flag = np.concatenate([self._pend_flag, flags])
         self._decide_pending(final=False)
 
     def _outlier_flags(self, raw: np.ndarray) -> np.ndarray:
         cfg = self.config
         cal = self.calibration
         if cal is not None and self._gating:
-            mag = np.linalg.norm((raw - cal.offset) @ cal.matrix.T, axis=1) / cal.field_strength
             gate = min(max(cfg.outlier_sigmas * cal.quality.fit_error, cfg.outlier_gate_min),
                        cfg.outlier_gate)
-            return np.abs(mag - 1.0) > gate
+            return _off_shell(raw, cal.offset, cal.matrix / cal.field_strength, gate)
         if cal is None and self._gate_ref is not None:
-            g, w = self._gate_ref
-            mag = np.linalg.norm((raw - g) @ w.T, axis=1)
-            return np.abs(mag - 1.0) > cfg.cold_outlier_gate
+            return _off_shell(raw, *self._gate_ref, cfg.cold_outlier_gate)
         return np.zeros(raw.shape[0], dtype=bool)
 
     def _decide_pending(self, *, final: bool) -> None:
@@ -396,25 +401,31 @@ class OnlineCalibrator:
         n_ready = n_pend if final else max(n_pend - half, 0)
         if n_ready == 0:
             return
-        h = self._hist_flag.shape[0]
-        flags = np.concatenate([self._hist_flag, self._pend_flag]).astype(np.int64)
-        csum = np.concatenate([[0], np.cumsum(flags)])
-        j = np.arange(n_ready) + h
-        lo = np.maximum(j - half, 0)
-        hi = np.minimum(j + half + 1, flags.shape[0])
-        frac = (csum[hi] - csum[lo]) / (hi - lo)
         outlier = self._pend_flag[:n_ready]
-        disturbed = (~outlier) & (frac > self.config.disturbance_outlier_fraction)
-        use = ~(outlier | disturbed)
-        self.n_outliers += int(np.count_nonzero(outlier))
-        self.n_disturbed += int(np.count_nonzero(disturbed))
         keep_a = 1.0 - 1.0 / self.config.change_window
-        wts = keep_a ** np.arange(n_ready - 1, -1, -1, dtype=float)
-        self._bad_ema = keep_a**n_ready * self._bad_ema + (1.0 - keep_a) * float(
-            wts @ (~use).astype(float)
-        )
-        pos = self.n_decided + np.nonzero(use)[0]
-        self._commit(self._pend_raw[:n_ready][use], self._pend_acc[:n_ready][use], pos)
+        if not (np.any(self._pend_flag) or np.any(self._hist_flag)):
+            # fast path: no outlier anywhere in the windows, every sample is used
+            self._bad_ema *= keep_a**n_ready
+            pos = self.n_decided + np.arange(n_ready)
+            self._commit(self._pend_raw[:n_ready], self._pend_acc[:n_ready], pos)
+        else:
+            h = self._hist_flag.shape[0]
+            flags = np.concatenate([self._hist_flag, self._pend_flag]).astype(np.int64)
+            csum = np.concatenate([[0], np.cumsum(flags)])
+            j = np.arange(n_ready) + h
+            lo = np.maximum(j - half, 0)
+            hi = np.minimum(j + half + 1, flags.shape[0])
+            frac = (csum[hi] - csum[lo]) / (hi - lo)
+            disturbed = (~outlier) & (frac > self.config.disturbance_outlier_fraction)
+            use = ~(outlier | disturbed)
+            self.n_outliers += int(np.count_nonzero(outlier))
+            self.n_disturbed += int(np.count_nonzero(disturbed))
+            wts = keep_a ** np.arange(n_ready - 1, -1, -1, dtype=float)
+            self._bad_ema = keep_a**n_ready * self._bad_ema + (1.0 - keep_a) * float(
+                wts @ (~use).astype(float)
+            )
+            pos = self.n_decided + np.nonzero(use)[0]
+            self._commit(self._pend_raw[:n_ready][use], self._pend_acc[:n_ready][use], pos)
         self.n_decided += n_ready
         keep = max(half, 0)
         self._hist_flag = np.concatenate([self._hist_flag, outlier])[-keep:] if keep else (
@@ -431,18 +442,17 @@ class OnlineCalibrator:
         last = int(pos[-1])
         self._decay_to(last)
         u = (raw - self._x0) / self._scale
-        p = quadric.design(u)
         w = self._lam ** (last - pos).astype(float) if self._lam < 1.0 else None
-        if w is None:
-            self._z += p.T @ p
-        else:
-            self._z += p.T @ (p * w[:, None])
+        self._z += quadric.information(u, w)
         self._coverage.add(raw, w)
-        good = np.all(np.isfinite(acc), axis=1)
-        if np.any(good):
+        missing = np.isnan(acc[:, 0])
+        if np.all(missing):
+            good = None
+        else:
+            good = np.all(np.isfinite(acc), axis=1)
             good &= np.linalg.norm(np.where(good[:, None], acc, 1.0), axis=1) > 0
-        self.n_bad_accel += int(np.count_nonzero(~good & ~np.all(np.isnan(acc), axis=1)))
-        if np.any(good):
+            self.n_bad_accel += int(np.count_nonzero(~good & ~missing))
+        if good is not None and np.any(good):
             r = plane.accel_rows(u[good], acc[good])
             if w is None:
                 self._moments += r.T @ r
@@ -456,8 +466,9 @@ class OnlineCalibrator:
         """Cold start with a bad fit: robust refit of the recent samples, restart Z from it.
 
         Trimmed least squares (ellipsoid, else sphere; samples beyond 3 x the
-        median residual dropped, four rounds) on the recent used samples; the inliers become the new
-        information and later samples are gated against the robust fit.
+        median residual dropped, four rounds) on the recent used samples; the
+        inliers become the new information and later samples are gated against
+        the robust fit.
         Returns False when no robust fit was found.
         """
         pts = self._recent_samples().copy()
@@ -520,7 +531,7 @@ class OnlineCalibrator:
         return max(cost, 0.0) / max(n_eff - k, 1.0)
 
     # ------------------------------------------------------------ evaluation
-    def _evaluate(self) -> Decision:
+    def _evaluate(self, *, force: bool = False) -> Decision:
         cfg = self.config
         every = cfg.evaluate_every if self.calibration is None else cfg.evaluate_every_accepted
         self._next_eval = self.n_arrived + every
@@ -530,6 +541,11 @@ class OnlineCalibrator:
         if self._gate_ref is not None and self._bad_ema > cfg.change_outlier_fraction:
             self._gate_ref = None  # the cold-start gate disagrees with the data: drop it
             self._bad_ema = 0.0
+        if self.calibration is not None and self._last_decision is not None and not force:
+            n_eff = self._n_fit if self._lam >= 1.0 else min(self._n_fit, 1.0 / (1.0 - self._lam))
+            if self._n_fit - self._n_fit_at_fit < cfg.evaluate_growth * n_eff:
+                return self._last_decision
+        self._n_fit_at_fit = self._n_fit
         cand = self._measure()
         candidate = self._make_candidate(cand)
         if candidate is not None and self.calibration is not None:
@@ -551,6 +567,7 @@ class OnlineCalibrator:
                 "with a robust fit, outliers are now gated"
             )
         self._apply(decision)
+        self._last_decision = decision
         return decision
 
     def _restart_fit(self) -> Decision:
@@ -763,6 +780,13 @@ def _unit_maps(thetas: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         return None
     ws = np.einsum("kij,kj,klj->kil", v, np.sqrt(w / rho2[:, None]), v)
     return cu, ws
+
+
+def _off_shell(raw: np.ndarray, offset: np.ndarray, w_unit: np.ndarray, gate: float) -> np.ndarray:
+    """True where | |w_unit (raw - offset)| - 1 | > gate (compared squared, no sqrt)."""
+    c = (raw - offset) @ w_unit.T
+    m2 = np.einsum("ij,ij->i", c, c)
+    return (m2 > (1.0 + gate) ** 2) | (m2 < (1.0 - gate) ** 2)
 
 
 def _recent_error(cal: Calibration, raw: np.ndarray) -> float:

@@ -45,6 +45,34 @@ def design(u: np.ndarray) -> np.ndarray:
     return out
 
 
+def information(u: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """sum_k w_k psi(u_k) psi(u_k)^T (10, 10) for normalised samples u (N, 3).
+
+    Same as ``design(u).T @ design(u)`` but builds the design rows transposed
+    (one contiguous row per coefficient), which is several times faster.
+    """
+    u = np.asarray(u, dtype=float).reshape(-1, 3)
+    x, y, z = u[:, 0], u[:, 1], u[:, 2]
+    pt = np.empty((N_AUG, u.shape[0]))
+    np.multiply(x, x, out=pt[9])
+    np.multiply(z, z, out=pt[7])
+    np.subtract(pt[9], pt[7], out=pt[0])
+    np.multiply(y, y, out=pt[1])
+    pt[9] += pt[1]
+    pt[9] += pt[7]
+    pt[1] -= pt[7]
+    np.multiply(x, 2.0 * y, out=pt[2])
+    np.multiply(x, 2.0 * z, out=pt[3])
+    np.multiply(y, 2.0 * z, out=pt[4])
+    np.multiply(x, 2.0, out=pt[5])
+    np.multiply(y, 2.0, out=pt[6])
+    np.multiply(z, 2.0, out=pt[7])
+    pt[8] = 1.0
+    if weights is None:
+        return pt @ pt.T
+    return (pt * weights) @ pt.T
+
+
 def theta_to_quadric(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
     """(A, b, c) of the normalised quadric from theta (trace(A) = 3)."""
     d_xx, d_yy, d_xy, d_xz, d_yz, p, q, r, c = (float(v) for v in theta)

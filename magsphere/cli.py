@@ -1,0 +1,436 @@
+"""The ``magsphere`` command line (CONVENTIONS.md, "Command line").
+
+Subcommands:
+
+``fit FILE``
+    Calibration record of a whole log (JSON on stdout, or ``--output``).
+``replay FILE --output OUT.csv``
+    Every sample through the online estimator in order; one CSV row per sample.
+``run``, ``simulate``
+    Registered, not implemented yet in this version (exit 2 with a message).
+
+Exit codes: 0 a calibration is in force ("accepted"); 3 the log gives no
+acceptable calibration (the record or stderr says why); 2 unreadable input,
+unusable arguments or settings, or a subcommand not implemented yet.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import math
+import os
+import sys
+import tempfile
+from datetime import UTC, datetime
+from typing import Any
+
+from magsphere.csvlog import LogData, LogFormatError, read_log
+from magsphere.settings import load_estimator_config
+from online.config import ConfigError, EstimatorConfig
+from online.estimator import Decision, OnlineCalibrator
+from online.heading import magnetic_heading_deg_scalar
+from online.record import FORMAT, from_record, to_record
+from online.types import Calibration, CalibrationError, InvalidSample
+
+EXIT_OK = 0
+EXIT_ERROR = 2
+EXIT_NO_CALIBRATION = 3
+
+#: First columns of the replay CSV, fixed by CONVENTIONS.md; then the extras.
+REPLAY_COLUMNS = ("t", "state", "heading_deg", "cx", "cy", "cz", "offset_x", "offset_y", "offset_z")
+REPLAY_EXTRA_COLUMNS = ("uncertainty_deg", "model")
+
+_NOT_IMPLEMENTED = "not implemented yet in this version"
+_RERUN_MESSAGE = "--rerun-save: Rerun output is not available in this version"
+
+
+class _UsageError(Exception):
+    """A problem with the input or the arguments: message on stderr, exit 2."""
+
+
+# ----------------------------------------------------------------- helpers
+def _err(text: str) -> None:
+    print(text, file=sys.stderr)
+
+
+def _now_iso() -> str:
+    return datetime.now(UTC).isoformat(timespec="seconds")
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a positive finite number, got {text!r}")
+    return value
+
+
+def _fmt(value: float | None) -> str:
+    """A derived float for the CSV ('%.9g'); empty for None."""
+    return "" if value is None else f"{value:.9g}"
+
+
+def _fmt_t(value: float) -> str:
+    """A time stamp: shortest text that reads back to the same float (keeps input precision)."""
+    return repr(float(value))
+
+
+def _load_config(path: str | None) -> EstimatorConfig:
+    if path is None:
+        return EstimatorConfig()
+    try:
+        return load_estimator_config(path)
+    except ConfigError as exc:
+        raise _UsageError(f"--config: {exc}") from None
+
+
+def _read_log(path: str) -> LogData:
+    try:
+        return read_log(path)
+    except (LogFormatError, OSError) as exc:
+        raise _UsageError(f"cannot read log: {exc}") from None
+
+
+def _load_calibration(path: str) -> Calibration:
+    try:
+        with open(path, encoding="utf-8") as fh:
+            rec = json.load(fh)
+    except FileNotFoundError:
+        raise _UsageError(f"--calibration: {path}: file not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise _UsageError(f"--calibration: {path}: cannot read: {exc}") from None
+    except json.JSONDecodeError as exc:
+        raise _UsageError(f"--calibration: {path}: not valid JSON: {exc}") from None
+    try:
+        return from_record(rec)
+    except (CalibrationError, TypeError, ValueError) as exc:
+        raise _UsageError(f"--calibration: {path}: not a usable calibration: {exc}") from None
+
+
+def _skipped_text(log: LogData) -> str:
+    if not log.rows_skipped:
+        return "0 rows skipped"
+    detail = ", ".join(f"{k} {v}" for k, v in log.skipped_by_reason.items())
+    lines = ", ".join(map(str, log.first_skipped_lines))
+    return f"{log.rows_skipped} rows skipped ({detail}; first at lines {lines})"
+
+
+def _field_settings(
+    args: argparse.Namespace, initial: Calibration | None = None
+) -> tuple[float | None, str]:
+    """(field_strength, units) for the estimator from the arguments (and a warm start)."""
+    if args.field_strength is not None:
+        units = args.units if args.units is not None else "uT"
+        if initial is not None and (
+            initial.units != units
+            or not math.isclose(initial.field_strength, args.field_strength, rel_tol=1e-9)
+        ):
+            _err(
+                f"note: the stored calibration is for F = {initial.field_strength:g} "
+                f"{initial.units}; new fits use F = {args.field_strength:g} {units}"
+            )
+        return args.field_strength, units
+    if initial is not None and initial.units != "raw":
+        if args.units is not None and args.units != initial.units:
+            _err(f"note: --units {args.units} ignored without --field-strength; "
+                 f"using the stored calibration's F = {initial.field_strength:g} {initial.units}")
+        return initial.field_strength, initial.units
+    if args.units is not None:
+        _err(f"note: --units {args.units} ignored: without --field-strength the units are 'raw'")
+    return None, "uT"
+
+
+def _counters_text(est: OnlineCalibrator) -> str:
+    st = est.status
+    bad_accel = int(getattr(est, "n_bad_accel", 0))
+    accel_text = f", accel unusable {bad_accel}" if bad_accel else ""
+    return (
+        f"used {st.samples_used}, outliers {st.outliers}, disturbed {st.disturbed}"
+        f"{accel_text}; state {est.state.value}: {est.message}"
+    )
+
+
+def _write_text_atomic(path: str, text: str) -> None:
+    """Write a whole file so that a reader never sees half of it."""
+    folder = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(prefix=".magsphere-", suffix=".tmp", dir=folder)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+
+
+def _failure_record(
+    est: OnlineCalibrator, decision: Decision, field_strength: float | None
+) -> dict[str, Any]:
+    """Record when no calibration is in force: what the estimator knows and why."""
+    st = est.status
+    quality: dict[str, Any] = {"samples": int(st.samples_used), "coverage": float(st.coverage)}
+    cand = est.candidate
+    if cand is not None:
+        q = cand.quality
+        quality["fit_error"] = float(q.fit_error) if math.isfinite(q.fit_error) else None
+        quality["condition"] = float(q.condition) if math.isfinite(q.condition) else None
+    rec: dict[str, Any] = {
+        "format": FORMAT,
+        "state": est.state.value,
+        "reason": est.message,
+        "reason_code": est.reason.value,
+        "quality": quality,
+        "units": est.units,
+        "created": _now_iso(),
+    }
+    if field_strength is not None:
+        rec["field_strength"] = float(field_strength)
+    if decision.model is not None:
+        rec["model"] = decision.model.value  # the model the last candidate was fitted with
+    return rec
+
+
+# ----------------------------------------------------------------- fit
+def _cmd_fit(args: argparse.Namespace) -> int:
+    config = _load_config(args.config)
+    log = _read_log(args.file)
+    field_strength, units = _field_settings(args)
+    est = OnlineCalibrator(
+        config, field_strength=field_strength, units=units, convention=args.convention
+    )
+    if log.accel is not None:
+        est.update_many(log.raw, accel=log.accel)
+    else:
+        est.update_many(log.raw)
+    decision = est.finish()
+    _err(f"fit: {log.samples} samples read from {log.source} ({_skipped_text(log)}), "
+         f"{_counters_text(est)}")
+
+    cal = est.calibration
+    if cal is not None:
+        record = to_record(dataclasses.replace(cal, created=_now_iso()))
+        code = EXIT_OK
+    else:
+        record = _failure_record(est, decision, field_strength)
+        code = EXIT_NO_CALIBRATION
+    text = json.dumps(record, indent=2) + "\n"
+    if args.output is None:
+        sys.stdout.write(text)
+    else:
+        try:
+            _write_text_atomic(args.output, text)
+        except OSError as exc:
+            raise _UsageError(
+                f"--output: cannot write {args.output}: {exc.strerror or exc}"
+            ) from None
+        what = "calibration" if code == EXIT_OK else f"record (state {record['state']})"
+        _err(f"fit: wrote {what} to {args.output}")
+    return code
+
+
+# ----------------------------------------------------------------- replay
+def _cmd_replay(args: argparse.Namespace) -> int:
+    if args.rerun_save is not None:
+        _err(_RERUN_MESSAGE)
+        return EXIT_ERROR
+    config = _load_config(args.config)
+    initial = _load_calibration(args.calibration) if args.calibration is not None else None
+    log = _read_log(args.file)
+    field_strength, units = _field_settings(args, initial)
+    est = OnlineCalibrator(
+        config, field_strength=field_strength, units=units, convention=args.convention,
+        initial=initial,
+    )
+    accel = log.accel
+    if accel is None:
+        _err("note: no accelerometer columns in the log: heading_deg assumes a level sensor")
+    try:
+        out = open(args.output, "w", encoding="utf-8", newline="")
+    except OSError as exc:
+        raise _UsageError(
+            f"--output: cannot write {args.output}: {exc.strerror or exc}"
+        ) from None
+
+    rows = 0
+    rejected = 0
+    no_tilt = 0
+    with out:
+        writer = csv.writer(out, lineterminator="\n")
+        writer.writerow(REPLAY_COLUMNS + REPLAY_EXTRA_COLUMNS)
+        t_all = log.t_s.tolist()
+        raw_all = log.raw.tolist()
+        acc_all = accel.tolist() if accel is not None else None
+        cal_seen: Calibration | None = None
+        fixed: list[str] = []
+        off = mat = None
+        for i, (x, y, z) in enumerate(raw_all):
+            a = acc_all[i] if acc_all is not None else None
+            try:
+                ok = est.update((x, y, z), a) if a is not None else est.update((x, y, z))
+            except InvalidSample as exc:
+                ok = False
+                if rejected == 0:
+                    _err(f"note: sample {i} refused by the estimator: {exc}")
+            if not ok:
+                rejected += 1
+                continue
+            cal = est.calibration
+            if cal is None:
+                writer.writerow((_fmt_t(t_all[i]), est.state.value, "", "", "", "", "", "", "",
+                                 "", ""))
+                rows += 1
+                continue
+            if cal is not cal_seen:
+                cal_seen = cal
+                off = cal.offset.tolist()
+                mat = cal.matrix.tolist()
+                fixed = [_fmt(v) for v in off] + [
+                    _fmt(cal.heading_uncertainty_deg), cal.model.value
+                ]
+            dx, dy, dz = x - off[0], y - off[1], z - off[2]
+            cx = mat[0][0] * dx + mat[0][1] * dy + mat[0][2] * dz
+            cy = mat[1][0] * dx + mat[1][1] * dy + mat[1][2] * dz
+            cz = mat[2][0] * dx + mat[2][1] * dy + mat[2][2] * dz
+            try:
+                heading = (
+                    magnetic_heading_deg_scalar(cx, cy, cz, *a) if a is not None
+                    else magnetic_heading_deg_scalar(cx, cy, cz)
+                )
+            except ValueError:  # zero specific force (free fall): tilt is undefined
+                heading = None
+                no_tilt += 1
+            writer.writerow([_fmt_t(t_all[i]), est.state.value, _fmt(heading), _fmt(cx),
+                             _fmt(cy), _fmt(cz), *fixed])
+            rows += 1
+    est.finish()
+    extra = ""
+    if rejected:
+        extra += f", {rejected} refused by the estimator (no row)"
+    if no_tilt:
+        extra += f", {no_tilt} rows without heading (zero accelerometer reading)"
+    _err(f"replay: {log.samples} samples read from {log.source} ({_skipped_text(log)}), "
+         f"{rows} rows written to {args.output}{extra}")
+    _err(f"replay: at end of log: {_counters_text(est)}")
+    return EXIT_OK if est.calibration is not None else EXIT_NO_CALIBRATION
+
+
+# ----------------------------------------------------------------- not yet
+def _cmd_not_implemented(args: argparse.Namespace) -> int:
+    _err(f"magsphere {args.command}: {_NOT_IMPLEMENTED} (only 'fit' and 'replay' are available)")
+    return EXIT_ERROR
+
+
+# ----------------------------------------------------------------- parser
+def _add_estimator_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--field-strength", type=_positive_float, metavar="F",
+        help="expected |field| after correction, in --units (default unit uT); without it "
+             "the calibration is in raw units ('raw')",
+    )
+    p.add_argument(
+        "--units", metavar="U",
+        help="unit of F, recorded in the calibration (default uT; only with --field-strength)",
+    )
+    p.add_argument(
+        "--convention", choices=("symmetric", "seed"), default="symmetric",
+        help="matrix convention: symmetric square root (default) or the paper's K^-1",
+    )
+    p.add_argument(
+        "--config", metavar="CONFIG.toml",
+        help="TOML file whose [estimator] table sets EstimatorConfig fields "
+             "(see configs/estimator.toml)",
+    )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``magsphere`` (subcommands fit, replay, run, simulate)."""
+    parser = argparse.ArgumentParser(
+        prog="magsphere",
+        description="Online three-axis magnetometer calibration.",
+        epilog="exit codes: 0 calibration accepted, 3 no acceptable calibration, "
+               "2 unreadable input, bad arguments or not implemented",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    fit = sub.add_parser(
+        "fit", help="calibration record of a whole log",
+        description="Fit a calibration to a whole log (CSV: t or t_s, mx,my,mz[,ax,ay,az]) and "
+                    "print its record as JSON (or write it with --output). Exit 0 when "
+                    "accepted, 3 when no acceptable fit exists (the record says why in "
+                    "'reason'), 2 on unreadable input.",
+    )
+    fit.add_argument("file", metavar="FILE", help="log file (CSV)")
+    fit.add_argument("--output", "-o", metavar="CAL.json",
+                     help="write the record to this file instead of stdout")
+    _add_estimator_options(fit)
+    fit.set_defaults(handler=_cmd_fit)
+
+    replay = sub.add_parser(
+        "replay", help="every sample through the online estimator, one CSV row each",
+        description="Run every sample of a log through the online estimator in order and "
+                    "write one row per sample used: "
+                    + ",".join(REPLAY_COLUMNS + REPLAY_EXTRA_COLUMNS)
+                    + ". heading_deg and cx,cy,cz stay empty until a calibration is in force. "
+                    "Exit 0 when a calibration is in force at the end, 3 when not, 2 on "
+                    "unreadable input.",
+    )
+    replay.add_argument("file", metavar="FILE", help="log file (CSV)")
+    replay.add_argument("--output", "-o", metavar="OUT.csv", required=True,
+                        help="the CSV to write")
+    replay.add_argument("--calibration", metavar="CAL.json",
+                        help="start from this calibration record (warm start)")
+    replay.add_argument("--rerun-save", metavar="X.rrd",
+                        help="Rerun recording: not available in this version (exit 2)")
+    _add_estimator_options(replay)
+    replay.set_defaults(handler=_cmd_replay)
+
+    for name, what in (
+        ("run", "the calibration service (Zenoh or CAN in and out)"),
+        ("simulate", "a simulated vehicle publishing raw frames"),
+    ):
+        p = sub.add_parser(
+            name, help=f"{what}: {_NOT_IMPLEMENTED}",
+            description=f"{what[0].upper()}{what[1:]}. This subcommand is {_NOT_IMPLEMENTED}: "
+                        "it takes any arguments, does nothing and exits with status 2.",
+        )
+        p.set_defaults(handler=_cmd_not_implemented, accepts_anything=True)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the command line; returns the exit status (0, 2 or 3)."""
+    parser = build_parser()
+    try:
+        args, extra = parser.parse_known_args(argv)
+        if extra and not getattr(args, "accepts_anything", False):
+            parser.error(f"unrecognized arguments: {' '.join(extra)}")
+    except SystemExit as exc:  # argparse: --help (0) or a usage error (2)
+        return exc.code if isinstance(exc.code, int) else EXIT_ERROR
+    try:
+        return args.handler(args)
+    except _UsageError as exc:
+        _err(f"magsphere {args.command}: {exc}")
+        return EXIT_ERROR
+    except BrokenPipeError:
+        # stdout closed early (e.g. piped into head): nothing more to say
+        try:
+            sys.stdout = open(os.devnull, "w")  # silence the flush at exit
+        except OSError:
+            pass
+        return EXIT_ERROR
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
+
+
+__all__ = ["EXIT_ERROR", "EXIT_NO_CALIBRATION", "EXIT_OK", "REPLAY_COLUMNS", "build_parser",
+           "main"]
