@@ -6,6 +6,8 @@ Subcommands:
     Calibration record of a whole log (JSON on stdout, or ``--output``).
 ``replay FILE --output OUT.csv``
     Every sample through the online estimator in order; one CSV row per sample.
+``demo``
+    A simulated vehicle through the online estimator (no hardware).
 ``run``, ``simulate``
     Registered, not implemented yet in this version (exit 2 with a message).
 
@@ -27,6 +29,7 @@ import tempfile
 from datetime import UTC, datetime
 from typing import Any
 
+from magsphere import demo
 from magsphere.csvlog import LogData, LogFormatError, read_log
 from magsphere.settings import load_estimator_config
 from online.config import ConfigError, EstimatorConfig
@@ -391,6 +394,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="Rerun recording: not available in this version (exit 2)")
     _add_estimator_options(replay)
     replay.set_defaults(handler=_cmd_replay)
+
+    demo.add_parser(sub)
 
     for name, what in (
         ("run", "the calibration service (Zenoh or CAN in and out)"),

@@ -43,7 +43,7 @@ class EstimatorConfig:
     min_samples: int = 200
     #: Sphere coverage (fraction of the 80 equal-area cells holding data) needed
     #: for the full ellipsoid model.
-    min_coverage_ellipsoid: float = 0.5
+    min_coverage_ellipsoid: float = 0.3
     #: Coverage below which not even the offset-only (sphere) model is tried.
     min_coverage_sphere: float = 0.15
     #: Samples a coverage cell needs before it counts as covered.
@@ -66,12 +66,13 @@ class EstimatorConfig:
     #: Largest accepted 1-sigma heading uncertainty (deg) of a new calibration.
     max_heading_uncertainty_deg: float = 2.0
     #: A sample whose corrected magnitude differs from F by more than
-    #: ``outlier_sigmas`` times the fit error of the calibration in force is an
-    #: outlier (counted, not used); the gate is kept within [outlier_gate_min,
-    #: outlier_gate] (fractions of F).
+    #: ``outlier_sigmas`` times the fit error of the (full ellipsoid) calibration in
+    #: force is an outlier (counted, not used); the gate is kept within
+    #: [outlier_gate_min, outlier_gate] (fractions of F). Under a sphere or plane
+    #: calibration, whose residual is systematic, the gate is ``outlier_gate``.
     outlier_sigmas: float = 5.0
     outlier_gate_min: float = 0.02
-    outlier_gate: float = 0.1
+    outlier_gate: float = 0.3
     #: Before any calibration is in force, after a fit was rejected for its fit
     #: error the fit is re-seeded robustly from the recent samples and later samples
     #: are gated against it with this looser gate (fraction of F).

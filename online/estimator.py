@@ -388,8 +388,12 @@ class OnlineCalibrator:
         cfg = self.config
         cal = self.calibration
         if cal is not None and self._gating:
-            gate = min(max(cfg.outlier_sigmas * cal.quality.fit_error, cfg.outlier_gate_min),
-                       cfg.outlier_gate)
+            gate = cfg.outlier_gate
+            if cal.model is FitModel.ELLIPSOID:
+                # a full model's residual is the noise: gate at a multiple of it (a
+                # restricted model's residual is systematic, so it gets the wide gate)
+                gate = min(max(cfg.outlier_sigmas * cal.quality.fit_error, cfg.outlier_gate_min),
+                           cfg.outlier_gate)
             return _off_shell(raw, cal.offset, cal.matrix / cal.field_strength, gate)
         if cal is None and self._gate_ref is not None:
             return _off_shell(raw, *self._gate_ref, cfg.cold_outlier_gate)
@@ -546,8 +550,7 @@ class OnlineCalibrator:
             if self._n_fit - self._n_fit_at_fit < cfg.evaluate_growth * n_eff:
                 return self._last_decision
         self._n_fit_at_fit = self._n_fit
-        cand = self._measure()
-        candidate = self._make_candidate(cand)
+        cand, candidate = self._best_candidate()
         if candidate is not None and self.calibration is not None:
             recent = self._recent_samples()
             cand = replace(
@@ -595,17 +598,36 @@ class OnlineCalibrator:
         self._apply(d)
         return d
 
-    def _measure(self) -> _Candidate:
+    def _best_candidate(self) -> tuple[_Candidate, Calibration | None]:
+        """Fit the models the coverage allows, richest first; the first that passes wins.
+
+        When none passes, the richest model's figures are returned, so its
+        reason is the one reported.
+        """
         cfg = self.config
         if self._n_fit < cfg.min_samples or self._x0 is None:
-            return _Candidate(self._n_fit, None, self.last_coverage)
+            return _Candidate(self._n_fit, None, self.last_coverage), None
         self._renormalise()
-        cov = self._coverage
-        coverage = cov.coverage(cfg.min_cell_samples)
+        coverage = self._coverage.coverage(cfg.min_cell_samples)
         self.last_coverage = coverage
-        model = self._choose_model(coverage)
-        if model is None:
-            return _Candidate(self._n_fit, None, coverage)
+        first: tuple[_Candidate, Calibration | None] | None = None
+        full_fit_error: float | None = None
+        for model in self._allowed_models(coverage):
+            cand = self._measure(model, coverage, full_fit_error)
+            if model is FitModel.ELLIPSOID and cand.ellipsoid is not None:
+                full_fit_error = cand.fit_error
+            cal = self._make_candidate(cand)
+            if _decide(cfg, cand, None, cal).replace_current:
+                return cand, cal
+            if first is None:
+                first = (cand, cal)
+        return first if first is not None else (_Candidate(self._n_fit, None, coverage), None)
+
+    def _measure(
+        self, model: FitModel, coverage: float, full_fit_error: float | None
+    ) -> _Candidate:
+        """Fit one model to the information and measure its gate figures."""
+        cfg = self.config
         z = self._total_information()
         if model is FitModel.PLANE:
             n, su, s2 = quadric.moments(self._z)
@@ -641,24 +663,33 @@ class OnlineCalibrator:
         rho2 = float(cu @ a @ cu - c)
         fit_error = math.sqrt(sigma2) / (2.0 * rho2)
         unc = self._heading_uncertainty(theta, zff, sigma2, model)
+        if model is not FitModel.ELLIPSOID:
+            # what the restricted model cannot explain (beyond the full model's
+            # residual, i.e. the noise) turns into heading error of about the same
+            # size in radians
+            floor = 0.0 if full_fit_error is None else full_fit_error
+            model_error = math.sqrt(max(fit_error * fit_error - floor * floor, 0.0))
+            unc = math.hypot(unc, math.degrees(model_error))
         return _Candidate(
             self._n_fit, model, coverage, ellipsoid=e, condition=condition,
             fit_error=fit_error, heading_uncertainty_deg=unc, tilt_aided=tilt_aided,
         )
 
-    def _choose_model(self, coverage: float) -> FitModel | None:
+    def _allowed_models(self, coverage: float) -> list[FitModel]:
+        """Models the coverage supports, richest first."""
         cfg = self.config
+        models = []
         if coverage >= cfg.min_coverage_ellipsoid or self._z_prior is not None:
-            return FitModel.ELLIPSOID
+            models.append(FitModel.ELLIPSOID)
         cov = self._coverage
         if (
             cov.azimuth_coverage(cfg.min_cell_samples) >= cfg.min_azimuth_coverage
             and cov.elevation_spread_deg(cfg.min_cell_samples) <= cfg.max_plane_elevation_spread_deg
         ):
-            return FitModel.PLANE
+            models.append(FitModel.PLANE)
         if coverage >= cfg.min_coverage_sphere:
-            return FitModel.SPHERE
-        return None
+            models.append(FitModel.SPHERE)
+        return models
 
     def _renormalise(self) -> None:
         """Move the normalisation to the current centre and radius when they drifted."""

@@ -262,20 +262,37 @@ def test_level_drive_plane_model_with_accelerometer():
         assert plain_err.max_deg >= 2.0, (seed, plain_err.max_deg)
 
 
-def test_offset_only_fallback_on_a_partial_arc():
-    """A quarter of the sphere: not enough for an ellipsoid, enough for the offset."""
-    rng = np.random.default_rng(9)
-    n = 2000
-    rot = sim._rotations(  # attitudes within a 60 deg cone
-        rng.uniform(-40, 40, n), rng.uniform(-40, 40, n), rng.uniform(0, 90, n)
-    )
-    h = rot.inv().apply(sim.earth_field(F_UT, 60.0))
-    dist = sim.Distortion.random(rng, F_UT, scale_spread=0.05, max_angle_deg=2)
-    raw = dist.apply(h) + rng.normal(size=h.shape) * 0.1
-    est = _run(raw)
-    assert est.calibration is not None, est.message
-    assert est.calibration.model is FitModel.SPHERE
-    assert est.last_coverage < EstimatorConfig().min_coverage_ellipsoid
+def test_offset_only_fallback_when_tilt_is_limited():
+    """Full yaw but roll/pitch within +-20 deg: an offset-only fit, good where it was fitted."""
+    for seed in (9, 10):
+        rng = np.random.default_rng(seed)
+        n = 2000
+        dist = sim.Distortion.random(rng, F_UT, scale_spread=0.05, max_angle_deg=2)
+        rec = sim.from_attitude(
+            rng.uniform(-20, 20, n), rng.uniform(-20, 20, n), rng.uniform(0, 360, n), rng,
+            distortion=dist, noise_rel=0.005,
+        )
+        est = _run(rec.raw)
+        cal = est.calibration
+        assert cal is not None, est.message
+        assert cal.model is FitModel.SPHERE, est.message
+        assert est.last_coverage < EstimatorConfig().min_coverage_ellipsoid
+        err = sim.heading_error_deg(cal.offset, cal.matrix, rec)
+        assert err.rms_deg < 3.0  # the unmodelled 5 % soft iron, nothing worse
+        assert np.max(np.abs(cal.offset[:2] - dist.offset[:2])) < 0.05 * F_UT
+
+
+def test_figure8_is_fitted_as_ellipsoid_not_sphere():
+    """Partial but well-conditioned coverage: the full model, close to the batch fit."""
+    for seed in (1, 2, 3):
+        rng = np.random.default_rng(seed)
+        dist = sim.Distortion.random(rng, F_UT, scale_spread=0.2, max_angle_deg=5.0)
+        rec = sim.figure8(1500, rng, distortion=dist, noise_rel=0.005)
+        est = _run(rec.raw, rec.accel)
+        cal = est.calibration
+        assert cal.model is FitModel.ELLIPSOID
+        assert est.n_outliers + est.n_disturbed < 0.02 * len(rec)
+        assert sim.heading_error_deg(cal.offset, cal.matrix, rec).rms_deg < 0.5
 
 
 # ---------------------------------------------------------------- robustness

@@ -1,0 +1,77 @@
+"""Helpers shared by the benchmark scripts: thread pinning check, machine line, tables.
+
+The scripts set ``OMP_NUM_THREADS``/``OPENBLAS_NUM_THREADS``/``MKL_NUM_THREADS`` to 1
+themselves, at their very top, before numpy is imported (this module imports numpy).
+"""
+
+from __future__ import annotations
+
+import datetime
+import os
+import platform
+import statistics
+import sys
+from collections.abc import Sequence
+
+import numpy as np
+
+THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def cpu_model() -> str:
+    """CPU model name from /proc/cpuinfo (Linux), else platform.processor()."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            for line in f:
+                if line.lower().startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def machine_line() -> str:
+    """One line: date, python, numpy, cpu count and model, BLAS thread pinning."""
+    now = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
+    threads = ", ".join(f"{v}={os.environ.get(v, 'unset')}" for v in THREAD_VARS)
+    return (
+        f"date {now} | python {platform.python_version()} | numpy {np.__version__} | "
+        f"cpu count {os.cpu_count()} ({cpu_model()}, {platform.machine()}) | {threads}"
+    )
+
+
+def pinning_warning(numpy_was_imported: bool) -> str | None:
+    """A warning when numpy was imported before the script could pin its threads."""
+    if numpy_was_imported:
+        return (
+            "WARNING: numpy was imported before this script set the thread variables; "
+            "BLAS may use more than one thread."
+        )
+    return None
+
+
+def table(headers: Sequence[str], rows: Sequence[Sequence[object]]) -> str:
+    """A Markdown table (cells converted with str)."""
+    out = ["| " + " | ".join(headers) + " |", "|" + "|".join("---" for _ in headers) + "|"]
+    for r in rows:
+        out.append("| " + " | ".join(str(c) for c in r) + " |")
+    return "\n".join(out)
+
+
+def median(values: Sequence[float]) -> float:
+    return float(statistics.median(values))
+
+
+def fmt(x: float | None, digits: int = 3) -> str:
+    """Number with ``digits`` significant digits; None -> '-'."""
+    if x is None:
+        return "-"
+    if x != x:  # NaN
+        return "nan"
+    if x in (float("inf"), float("-inf")):
+        return "inf"
+    return f"{x:.{digits}g}"
+
+
+def flush() -> None:
+    sys.stdout.flush()
