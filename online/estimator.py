@@ -777,11 +777,18 @@ class OnlineCalibrator:
             if self._lam < 1.0 and self.config.prior_weight_samples > 0:
                 self._z_prior = self._prior_information(d.candidate.ellipsoid)
                 self._prior_set_at = self.n_decided
+        message = d.message
         if self.calibration is not None:
             self.state = EstimatorState.ACCEPTED
+            if not d.replace_current and d.reason not in (
+                Reason.KEPT_CURRENT, Reason.FIELD_CHANGED, Reason.WARM_START
+            ):
+                message = f"kept current {self.calibration.model.value} calibration; " + (
+                    f"candidate: {message}"
+                )
         else:
             self.state = d.state
-        self.reason, self.message = d.reason, d.message
+        self.reason, self.message = d.reason, message
 
     def recent_fit_error(self, cal: Calibration) -> float:
         """Relative RMS of |corrected|/F - 1 of ``cal`` on the recent inlier samples."""

@@ -513,3 +513,31 @@ def test_real_ximu_partial_coverage_is_never_a_full_ellipsoid(capsys):
         assert rec["model"] in ("sphere", "plane")
     else:
         assert rec["state"] != "accepted" and rec["reason"]
+
+
+def _replay_rows(capsys, tmp_path, rel):
+    out_csv = tmp_path / "out.csv"
+    code, _, err = run(capsys, "replay", shared(rel), "--output", out_csv)
+    with open(out_csv, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    return code, err, rows
+
+
+@pytest.mark.parametrize(
+    "rel", ["ck_explorer_accmag/mag.csv", "qmc5883l_tomisuarez/mag_filtered.csv"]
+)
+def test_real_replay_full_sphere_accepts_an_ellipsoid(capsys, tmp_path, rel):
+    code, err, rows = _replay_rows(capsys, tmp_path, rel)
+    assert code == 0, err
+    assert rows[-1]["state"] == "accepted" and rows[-1]["model"] == "ellipsoid"
+    # heading appears with the first calibration and stays
+    first = next(i for i, r in enumerate(rows) if r["heading_deg"])
+    assert all(r["heading_deg"] for r in rows[first:])
+    assert all(not r["heading_deg"] for r in rows[:first])
+
+
+def test_real_replay_partial_coverage_falls_back(capsys, tmp_path):
+    code, err, rows = _replay_rows(capsys, tmp_path, "ximu_fusion_example/mag.csv")
+    assert code in (0, 3), err
+    models = {r["model"] for r in rows if r["model"]}
+    assert "ellipsoid" not in models, models

@@ -1,0 +1,317 @@
+"""Heading error of the online calibration versus samples seen, against the batch fit.
+
+For each scenario (tumble, figure8, level drive with the accelerometer) and seed, a
+random distortion (``Distortion.random(rng, 50.0)``) and a recording with 0.5 %
+noise are simulated. The samples are fed to ``OnlineCalibrator.update_many`` in
+pieces; at every checkpoint the calibration in force (``est.calibration``) is read
+and scored with ``magsphere.simulation.heading_error_deg(offset, matrix, rec)``:
+the calibration applied to the *clean* readings of the whole recording, the best
+constant rotation removed, RMS over all samples. The same score is computed for
+the batch reference fitted on the samples seen so far (``online.batch.fit_batch``:
+Li-Griffiths + geometric refinement; for the level drive also the plain
+Li-Griffiths fit, both 3-D fits).
+
+Prints one Markdown table per scenario and a summary. This is a benchmark, not a
+test: nothing is asserted; targets are stated and whether they are met is printed.
+
+Run from the repository root: ``python -m benchmarks.convergence [--quick] [--plot]``.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+_NUMPY_WAS_IMPORTED = "numpy" in sys.modules
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[_var] = "1"  # one core: set before numpy is imported
+
+import argparse  # noqa: E402
+import math  # noqa: E402
+import time  # noqa: E402
+from collections import Counter  # noqa: E402
+from dataclasses import dataclass, field  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from benchmarks._common import machine_line, median, pinning_warning, table  # noqa: E402
+from magsphere import simulation as sim  # noqa: E402
+from online import OnlineCalibrator  # noqa: E402
+from online.batch import fit_batch, fit_ellipsoid_li_griffiths  # noqa: E402
+from online.extraction import calibration_from_ellipsoid  # noqa: E402
+from online.types import CalibrationError, FitQuality  # noqa: E402
+
+F_UT = 50.0
+NOISE_REL = 0.005
+CHECKPOINTS = (200, 300, 500, 750, 1000, 1500, 2000, 3000)
+QUICK_CHECKPOINTS = (200, 500, 1000, 2000, 3000)
+SCENARIOS = ("tumble", "figure8", "level_drive")
+N_SAMPLES = {"tumble": 3000, "figure8": 3000, "level_drive": 3000}
+RATIO_TARGET = 1.1
+LEVEL_TARGET_DEG = 1.0
+STAY_UNDER_DEG = 1.0
+_Q = FitQuality(0, 0.0, 0.0, 0.0, True)
+REPO_ROOT = Path(__file__).resolve().parent.parent
+
+
+@dataclass
+class Point:
+    """One checkpoint of one seed."""
+
+    online: float | None  # RMS heading error (deg); None: no calibration in force
+    online_max: float | None
+    batch: float | None  # None: the batch fit failed
+    plain: float | None  # plain Li-Griffiths (level drive only)
+    state: str
+    detail: str = ""
+
+
+@dataclass
+class Run:
+    scenario: str
+    seed: int
+    points: dict[int, Point] = field(default_factory=dict)
+    final_message: str = ""
+
+
+def simulate(scenario: str, seed: int) -> tuple[sim.Recording, bool]:
+    """Recording of the scenario and whether the accelerometer goes to the estimator."""
+    rng = np.random.default_rng([SCENARIOS.index(scenario), seed])
+    dist = sim.Distortion.random(rng, F_UT)
+    n = N_SAMPLES[scenario]
+    if scenario == "tumble":
+        return sim.tumble(n, rng, distortion=dist, noise_rel=NOISE_REL), False
+    if scenario == "figure8":
+        return sim.figure8(n, rng, distortion=dist, noise_rel=NOISE_REL), False
+    rec = sim.level_drive(n, rng, turns=5, max_tilt_deg=5.0, distortion=dist,
+                          noise_rel=NOISE_REL)
+    return rec, True
+
+
+def _score(offset: np.ndarray, matrix: np.ndarray, rec: sim.Recording) -> tuple[float, float]:
+    err = sim.heading_error_deg(offset, matrix, rec)
+    return err.rms_deg, err.max_deg
+
+
+def _batch_score(fit, pts: np.ndarray, rec: sim.Recording) -> float | None:
+    try:
+        cal = calibration_from_ellipsoid(fit(pts), _Q, field_strength=F_UT)
+        return _score(cal.offset, cal.matrix, rec)[0]
+    except (CalibrationError, ValueError, np.linalg.LinAlgError):
+        return None
+
+
+def run_one(scenario: str, seed: int, checkpoints: tuple[int, ...]) -> Run:
+    rec, with_accel = simulate(scenario, seed)
+    raw = np.array(rec.raw)
+    acc = np.array(rec.accel) if with_accel else None
+    est = OnlineCalibrator(field_strength=F_UT)
+    run = Run(scenario, seed)
+    prev = 0
+    for cp in checkpoints:
+        cp = min(cp, raw.shape[0])
+        est.update_many(raw[prev:cp], None if acc is None else acc[prev:cp])
+        prev = cp
+        cal = est.calibration
+        online = online_max = None
+        if cal is not None:
+            online, online_max = _score(cal.offset, cal.matrix, rec)
+        batch = _batch_score(fit_batch, raw[:cp], rec)
+        plain = _batch_score(fit_ellipsoid_li_griffiths, raw[:cp], rec) if with_accel else None
+        model = est.model.value if est.model is not None else "-"
+        detail = ""
+        if cal is not None and cal.model.value == "plane":
+            detail = cal.extra.get("plane_z_row", "")
+        run.points[cp] = Point(online, online_max, batch, plain,
+                               f"{est.state.value}/{model}", detail)
+    run.final_message = est.message
+    return run
+
+
+# ------------------------------------------------------------------ summaries
+def _med(values: list[float | None]) -> float | None:
+    """Median with None counted as +inf; None when the median itself is None/inf."""
+    if not values:
+        return None
+    m = median([math.inf if v is None else v for v in values])
+    return None if math.isinf(m) else m
+
+
+def _f(x: float | None, digits: int = 3) -> str:
+    return "-" if x is None else f"{x:.{digits}f}"
+
+
+def _ratios(points: list[Point]) -> list[float]:
+    return [p.online / p.batch for p in points
+            if p.online is not None and p.batch is not None and p.batch > 0]
+
+
+def _states(points: list[Point]) -> str:
+    c = Counter(p.state + (f" ({p.detail})" if p.detail else "") for p in points)
+    return ", ".join(f"{k} ×{v}" for k, v in c.most_common())
+
+
+def stays_under(run: Run, limit: float) -> int | None:
+    """First checkpoint from which the online error is < limit at every later one."""
+    first = None
+    for cp in sorted(run.points):
+        v = run.points[cp].online
+        if v is not None and v < limit:
+            if first is None:
+                first = cp
+        else:
+            first = None
+    return first
+
+
+def scenario_table(scenario: str, runs: list[Run], checkpoints: tuple[int, ...]) -> str:
+    with_plain = scenario == "level_drive"
+    headers = ["samples", "online RMS deg (median)", "online RMS deg (worst seed)",
+               "batch RMS deg (median)"]
+    if with_plain:
+        headers.append("plain Li-Griffiths RMS deg (median)")
+    headers += ["ratio online/batch (median)", "calibrated seeds", "online state/model"]
+    rows = []
+    for cp in checkpoints:
+        pts = [r.points[cp] for r in runs if cp in r.points]
+        online = [p.online for p in pts]
+        n_cal = sum(v is not None for v in online)
+        worst = None if n_cal < len(pts) else max(online)
+        batch = [p.batch for p in pts]
+        ratios = _ratios(pts)
+        row = [cp, _f(_med(online)), _f(worst) if n_cal == len(pts) else "-",
+               _f(_med(batch)) + (f" ({sum(b is None for b in batch)} fail)"
+                                  if any(b is None for b in batch) else "")]
+        if with_plain:
+            row.append(_f(_med([p.plain for p in pts])))
+        row += [_f(median(ratios), 2) if ratios else "-", f"{n_cal}/{len(pts)}",
+                _states(pts)]
+        rows.append(row)
+    return table(headers, rows)
+
+
+def summary_rows(scenario: str, runs: list[Run], final: int) -> list[list[str]]:
+    pts = [r.points[final] for r in runs]
+    ratios = _ratios(pts)
+    online = [p.online for p in pts]
+    online_max = [p.online_max for p in pts]
+    all_cal = all(v is not None for v in online)
+    worst_rms = max(online) if all_cal else None
+    worst_max = max(online_max) if all_cal else None
+    r_med = median(ratios) if ratios else None
+    r_max = max(ratios) if ratios else None
+    if scenario == "level_drive":
+        target = f"online RMS <= {LEVEL_TARGET_DEG:g} deg (every seed)"
+        met = all_cal and worst_rms <= LEVEL_TARGET_DEG
+    else:
+        target = f"ratio <= {RATIO_TARGET:g} (every seed)"
+        met = r_max is not None and len(ratios) == len(pts) and r_max <= RATIO_TARGET
+    under = [stays_under(r, STAY_UNDER_DEG) for r in runs]
+    under_med = _med([None if u is None else float(u) for u in under])
+    under_worst = "never" if any(u is None for u in under) else str(max(under))
+    return [[
+        scenario, str(final), _f(r_med, 2), _f(r_max, 2), _f(_med(online)), _f(worst_rms),
+        _f(worst_max), target, "yes" if met else "NO",
+        "never" if under_med is None else f"{under_med:g}", under_worst,
+    ]]
+
+
+def plot(all_runs: dict[str, list[Run]], checkpoints: tuple[int, ...], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(all_runs), figsize=(5 * len(all_runs), 4), sharey=True)
+    for ax, (scenario, runs) in zip(np.atleast_1d(axes), all_runs.items(), strict=True):
+        for key, label, style in (("online", "online", "o-"), ("batch", "batch (fit_batch)", "s--"),
+                                  ("plain", "plain Li-Griffiths", "^:")):
+            xs, ys = [], []
+            for cp in checkpoints:
+                vals = [getattr(r.points[cp], key) for r in runs if cp in r.points]
+                if key == "plain" and all(v is None for v in vals):
+                    continue
+                m = _med(vals)
+                if m is not None:
+                    xs.append(cp)
+                    ys.append(m)
+            if xs:
+                ax.plot(xs, ys, style, label=label)
+        ax.axhline(STAY_UNDER_DEG, color="grey", lw=0.8)
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_title(scenario)
+        ax.set_xlabel("samples seen")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend()
+    np.atleast_1d(axes)[0].set_ylabel("RMS heading error, deg (median over seeds)")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.convergence", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true",
+                        help="2 seeds, fewer checkpoints (CI checks that the script runs)")
+    parser.add_argument("--seeds", type=int, default=None, help="number of seeds (default 5, 2)")
+    parser.add_argument("--plot", action="store_true",
+                        help="write docs/convergence.png (matplotlib, Agg backend)")
+    parser.add_argument("--plot-path", type=Path, default=REPO_ROOT / "docs" / "convergence.png")
+    args = parser.parse_args(argv)
+    seeds = args.seeds or (2 if args.quick else 5)
+    checkpoints = QUICK_CHECKPOINTS if args.quick else CHECKPOINTS
+
+    print("## magsphere convergence benchmark" + (" (--quick)" if args.quick else "") + "\n")
+    print(machine_line() + "\n")
+    warning = pinning_warning(_NUMPY_WAS_IMPORTED)
+    if warning:
+        print(warning + "\n")
+    print(f"Seeds 0..{seeds - 1}, noise_rel {NOISE_REL}, field {F_UT:g} uT, "
+          f"`Distortion.random(rng, {F_UT:g})`; level drive: turns=5, max_tilt_deg=5, "
+          "accelerometer passed to the estimator. Errors: RMS heading error (deg) of the "
+          "calibration alone on the clean readings of the whole recording, best constant "
+          "rotation removed. '-' = no calibration in force (or no ratio).\n")
+    t0 = time.perf_counter()
+    all_runs: dict[str, list[Run]] = {}
+    summary = []
+    for scenario in SCENARIOS:
+        runs = [run_one(scenario, s, checkpoints) for s in range(seeds)]
+        all_runs[scenario] = runs
+        print(f"### {scenario} (n = {N_SAMPLES[scenario]})\n")
+        print(scenario_table(scenario, runs, checkpoints))
+        print()
+        final = max(runs[0].points)
+        per_seed = []
+        for r in runs:
+            p = r.points[final]
+            ratio = (p.online / p.batch if p.online is not None and p.batch else None)
+            per_seed.append([r.seed, _f(p.online), _f(p.online_max), _f(p.batch)]
+                            + ([_f(p.plain)] if scenario == "level_drive" else [])
+                            + [_f(ratio, 2), p.state, r.final_message])
+        print(f"Per seed at {final} samples:\n")
+        print(table(["seed", "online RMS deg", "online max deg", "batch RMS deg"]
+                    + (["plain LG RMS deg"] if scenario == "level_drive" else [])
+                    + ["ratio", "state/model", "last estimator message"], per_seed))
+        print()
+        summary += summary_rows(scenario, runs, final)
+    print("### Summary once coverage is complete (final checkpoint)\n")
+    print(table(["scenario", "samples", "ratio online/batch (median)", "ratio (max over seeds)",
+                 "online RMS deg (median)", "online RMS deg (worst)", "online max deg (worst)",
+                 "target", "met", "samples until online stays < 1 deg (median)",
+                 "(worst seed)"], summary))
+    print("\nFor the level drive the batch fits are 3-D ellipsoid fits of nearly planar data "
+          "and are expected to be much worse; the ratio is reported but the target there is "
+          f"the online RMS error <= {LEVEL_TARGET_DEG:g} deg.")
+    if args.plot:
+        plot(all_runs, checkpoints, args.plot_path)
+        print(f"\nPlot written to {args.plot_path}")
+    print(f"\nTotal benchmark time {time.perf_counter() - t0:.1f} s.")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
