@@ -37,7 +37,7 @@ import numpy as np  # noqa: E402
 
 from benchmarks._common import machine_line, median, pinning_warning, table  # noqa: E402
 from magsphere import simulation as sim  # noqa: E402
-from online import OnlineCalibrator  # noqa: E402
+from online import FitModel, OnlineCalibrator  # noqa: E402
 from online.batch import fit_batch, fit_ellipsoid_li_griffiths  # noqa: E402
 from online.extraction import calibration_from_ellipsoid  # noqa: E402
 from online.types import CalibrationError, FitQuality  # noqa: E402
@@ -65,6 +65,10 @@ class Point:
     plain: float | None  # plain Li-Griffiths (level drive only)
     state: str
     detail: str = ""
+    ls_now: float | None = None  # ellipsoid LS solution of the information now
+    claimed: float | None = None  # the calibration's own 1-sigma heading uncertainty
+    cal_samples: int | None = None  # samples in the calibration in force
+    coverage: float = 0.0
 
 
 @dataclass
@@ -119,12 +123,22 @@ def run_one(scenario: str, seed: int, checkpoints: tuple[int, ...]) -> Run:
             online, online_max = _score(cal.offset, cal.matrix, rec)
         batch = _batch_score(fit_batch, raw[:cp], rec)
         plain = _batch_score(fit_ellipsoid_li_griffiths, raw[:cp], rec) if with_accel else None
+        ls_now = None
+        if not with_accel:
+            e = est.estimate(FitModel.ELLIPSOID)
+            if e is not None:
+                ls_now = _batch_score(lambda _pts, e=e: e, raw[:cp], rec)
         model = est.model.value if est.model is not None else "-"
         detail = ""
-        if cal is not None and cal.model.value == "plane":
+        if cal is not None and cal.model is FitModel.PLANE:
             detail = cal.extra.get("plane_z_row", "")
-        run.points[cp] = Point(online, online_max, batch, plain,
-                               f"{est.state.value}/{model}", detail)
+        run.points[cp] = Point(
+            online, online_max, batch, plain, f"{est.state.value}/{model}", detail,
+            ls_now=ls_now,
+            claimed=None if cal is None else cal.heading_uncertainty_deg,
+            cal_samples=None if cal is None else cal.quality.samples,
+            coverage=est.last_coverage,
+        )
     run.final_message = est.message
     return run
 
@@ -165,28 +179,43 @@ def stays_under(run: Run, limit: float) -> int | None:
     return first
 
 
+def _batch_cell(values: list[float | None]) -> str:
+    """Median of the successful fits; 'fail' when none succeeded, '(k fail)' when some."""
+    ok = [v for v in values if v is not None]
+    if not ok:
+        return "fail"
+    n_fail = len(values) - len(ok)
+    return _f(median(ok)) + (f" ({n_fail} fail)" if n_fail else "")
+
+
 def scenario_table(scenario: str, runs: list[Run], checkpoints: tuple[int, ...]) -> str:
     with_plain = scenario == "level_drive"
     headers = ["samples", "online RMS deg (median)", "online RMS deg (worst seed)",
                "batch RMS deg (median)"]
     if with_plain:
         headers.append("plain Li-Griffiths RMS deg (median)")
-    headers += ["ratio online/batch (median)", "calibrated seeds", "online state/model"]
+    headers.append("ratio online/batch (median)")
+    if not with_plain:
+        headers.append("online LS of all samples so far, RMS deg (median)")
+    headers += ["claimed 1-sigma deg (median)", "samples in calibration (median)",
+                "coverage (median)", "calibrated seeds", "online state/model"]
     rows = []
     for cp in checkpoints:
         pts = [r.points[cp] for r in runs if cp in r.points]
         online = [p.online for p in pts]
         n_cal = sum(v is not None for v in online)
-        worst = None if n_cal < len(pts) else max(online)
-        batch = [p.batch for p in pts]
         ratios = _ratios(pts)
-        row = [cp, _f(_med(online)), _f(worst) if n_cal == len(pts) else "-",
-               _f(_med(batch)) + (f" ({sum(b is None for b in batch)} fail)"
-                                  if any(b is None for b in batch) else "")]
+        row = [cp, _f(_med(online)), _f(max(online)) if n_cal == len(pts) else "-",
+               _batch_cell([p.batch for p in pts])]
         if with_plain:
-            row.append(_f(_med([p.plain for p in pts])))
-        row += [_f(median(ratios), 2) if ratios else "-", f"{n_cal}/{len(pts)}",
-                _states(pts)]
+            row.append(_batch_cell([p.plain for p in pts]))
+        row.append(_f(median(ratios), 2) if ratios else "-")
+        if not with_plain:
+            row.append(_f(_med([p.ls_now for p in pts])))
+        samples = _med([None if p.cal_samples is None else float(p.cal_samples) for p in pts])
+        row += [_f(_med([p.claimed for p in pts]), 2),
+                "-" if samples is None else f"{samples:g}",
+                _f(median([p.coverage for p in pts]), 2), f"{n_cal}/{len(pts)}", _states(pts)]
         rows.append(row)
     return table(headers, rows)
 

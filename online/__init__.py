@@ -8,18 +8,23 @@ from .estimator import Decision, EstimatorStatus, OnlineCalibrator
 from .extraction import calibration_from_ellipsoid
 from .record import from_record, to_record
 from .types import (
+    AccelSample,
     Calibration,
     CalibrationError,
     Ellipsoid,
     EstimatorState,
     FitModel,
     FitQuality,
+    GyroSample,
+    HeadingOutput,
     InvalidSample,
+    MagSample,
     Reason,
     SeedModel,
 )
 
 __all__ = [
+    "AccelSample",
     "Calibration",
     "CalibrationError",
     "ConfigError",
@@ -30,7 +35,10 @@ __all__ = [
     "EstimatorStatus",
     "FitModel",
     "FitQuality",
+    "GyroSample",
+    "HeadingOutput",
     "InvalidSample",
+    "MagSample",
     "OnlineCalibrator",
     "Reason",
     "SeedModel",

@@ -12,6 +12,7 @@ in m/s^2.
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -187,3 +188,92 @@ class Calibration:
         """The raw-space ellipsoid this calibration maps onto the sphere of radius F."""
         shape = self.matrix.T @ self.matrix / self.field_strength**2
         return Ellipsoid(self.offset, shape)
+
+
+def _vec3(value: object, name: str) -> tuple[float, float, float]:
+    try:
+        x, y, z = (float(v) for v in value)  # type: ignore[union-attr]
+    except (TypeError, ValueError):
+        raise InvalidSample(f"{name} must be 3 numbers, got {value!r}") from None
+    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+        raise InvalidSample(f"{name} must be finite, got {(x, y, z)!r}")
+    return (x, y, z)
+
+
+def _stamp(t_s: object, seq: object) -> tuple[float, int]:
+    try:
+        t = float(t_s)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        raise InvalidSample(f"t must be a number of seconds, got {t_s!r}") from None
+    if not math.isfinite(t):
+        raise InvalidSample(f"t must be finite, got {t_s!r}")
+    if isinstance(seq, bool) or not isinstance(seq, int) or seq < 0:
+        raise InvalidSample(f"seq must be a non-negative integer, got {seq!r}")
+    return t, seq
+
+
+@dataclass(frozen=True, slots=True)
+class MagSample:
+    """A raw magnetometer sample: t in s, field in raw units (sensor mapped to FRD)."""
+
+    t_s: float
+    seq: int
+    field: tuple[float, float, float]
+    sensor_id: int = 0
+
+    def __post_init__(self) -> None:
+        t, seq = _stamp(self.t_s, self.seq)
+        object.__setattr__(self, "t_s", t)
+        object.__setattr__(self, "field", _vec3(self.field, "field"))
+
+
+@dataclass(frozen=True, slots=True)
+class AccelSample:
+    """An accelerometer sample: t in s, specific force in m/s^2, body FRD."""
+
+    t_s: float
+    seq: int
+    accel: tuple[float, float, float]
+    sensor_id: int = 0
+
+    def __post_init__(self) -> None:
+        t, seq = _stamp(self.t_s, self.seq)
+        object.__setattr__(self, "t_s", t)
+        object.__setattr__(self, "accel", _vec3(self.accel, "accel"))
+
+
+@dataclass(frozen=True, slots=True)
+class GyroSample:
+    """A gyroscope sample: t in s, angular rate in rad/s, body FRD."""
+
+    t_s: float
+    seq: int
+    gyro: tuple[float, float, float]
+    sensor_id: int = 0
+
+    def __post_init__(self) -> None:
+        t, seq = _stamp(self.t_s, self.seq)
+        object.__setattr__(self, "t_s", t)
+        object.__setattr__(self, "gyro", _vec3(self.gyro, "gyro"))
+
+
+@dataclass(frozen=True, slots=True)
+class HeadingOutput:
+    """What the service publishes per raw sample used (CONVENTIONS.md "heading").
+
+    t_s and seq are those of the raw sample answered. heading_deg is the
+    tilt-compensated magnetic heading in [0, 360) (None until a calibration is in
+    force); true_heading_deg only when the declination is known; field is the
+    corrected field in ``units`` (None before a calibration); level_assumed is
+    True when no accelerometer sample was available for tilt compensation.
+    """
+
+    t_s: float
+    seq: int
+    heading_deg: float | None
+    true_heading_deg: float | None
+    uncertainty_deg: float | None
+    state: str
+    field: tuple[float, float, float] | None
+    units: str
+    level_assumed: bool = True
