@@ -10,8 +10,10 @@ import datetime
 import os
 import platform
 import statistics
+import subprocess
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 
@@ -30,13 +32,28 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
+def git_revision() -> str:
+    """Short commit of the repository, '+local changes' when the tree is dirty."""
+    root = Path(__file__).resolve().parent.parent
+    try:
+        rev = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"],
+                             capture_output=True, text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--",
+                                "online", "magsphere"],
+                               capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return rev + (" + local changes in online/ or magsphere/" if dirty else "")
+
+
 def machine_line() -> str:
-    """One line: date, python, numpy, cpu count and model, BLAS thread pinning."""
+    """One line: date, commit, python, numpy, cpu count and model, BLAS thread pinning."""
     now = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
     threads = ", ".join(f"{v}={os.environ.get(v, 'unset')}" for v in THREAD_VARS)
     return (
-        f"date {now} | python {platform.python_version()} | numpy {np.__version__} | "
-        f"cpu count {os.cpu_count()} ({cpu_model()}, {platform.machine()}) | {threads}"
+        f"date {now} | commit {git_revision()} | python {platform.python_version()} | "
+        f"numpy {np.__version__} | cpu count {os.cpu_count()} ({cpu_model()}, "
+        f"{platform.machine()}) | {threads}"
     )
 
 

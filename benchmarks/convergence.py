@@ -28,6 +28,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import argparse  # noqa: E402
 import math  # noqa: E402
+import statistics  # noqa: E402
 import time  # noqa: E402
 from collections import Counter  # noqa: E402
 from dataclasses import dataclass, field  # noqa: E402
@@ -98,11 +99,15 @@ def _score(offset: np.ndarray, matrix: np.ndarray, rec: sim.Recording) -> tuple[
     return err.rms_deg, err.max_deg
 
 
+_FAILURES: dict[str, str] = {}  # scenario -> first batch failure message
+
+
 def _batch_score(fit, pts: np.ndarray, rec: sim.Recording) -> float | None:
     try:
         cal = calibration_from_ellipsoid(fit(pts), _Q, field_strength=F_UT)
         return _score(cal.offset, cal.matrix, rec)[0]
-    except (CalibrationError, ValueError, np.linalg.LinAlgError):
+    except (CalibrationError, ValueError, np.linalg.LinAlgError) as exc:
+        _FAILURES.setdefault(rec.scenario, f"{type(exc).__name__}: {exc}")
         return None
 
 
@@ -156,9 +161,14 @@ def _f(x: float | None, digits: int = 3) -> str:
     return "-" if x is None else f"{x:.{digits}f}"
 
 
-def _ratios(points: list[Point]) -> list[float]:
-    return [p.online / p.batch for p in points
-            if p.online is not None and p.batch is not None and p.batch > 0]
+def _ratios(points: list[Point], ref: str = "batch") -> list[float]:
+    """online / reference per seed, where both exist (ref: 'batch' or 'plain')."""
+    out = []
+    for p in points:
+        r = getattr(p, ref)
+        if p.online is not None and r is not None and r > 0:
+            out.append(p.online / r)
+    return out
 
 
 def _states(points: list[Point]) -> str:
@@ -195,7 +205,9 @@ def scenario_table(scenario: str, runs: list[Run], checkpoints: tuple[int, ...])
     if with_plain:
         headers.append("plain Li-Griffiths RMS deg (median)")
     headers.append("ratio online/batch (median)")
-    if not with_plain:
+    if with_plain:
+        headers.append("ratio online/plain (median)")
+    else:
         headers.append("online LS of all samples so far, RMS deg (median)")
     headers += ["claimed 1-sigma deg (median)", "samples in calibration (median)",
                 "coverage (median)", "calibrated seeds", "online state/model"]
@@ -210,7 +222,10 @@ def scenario_table(scenario: str, runs: list[Run], checkpoints: tuple[int, ...])
         if with_plain:
             row.append(_batch_cell([p.plain for p in pts]))
         row.append(_f(median(ratios), 2) if ratios else "-")
-        if not with_plain:
+        if with_plain:
+            plain_ratios = _ratios(pts, "plain")
+            row.append(_f(median(plain_ratios), 2) if plain_ratios else "-")
+        else:
             row.append(_f(_med([p.ls_now for p in pts])))
         samples = _med([None if p.cal_samples is None else float(p.cal_samples) for p in pts])
         row += [_f(_med([p.claimed for p in pts]), 2),
@@ -223,6 +238,10 @@ def scenario_table(scenario: str, runs: list[Run], checkpoints: tuple[int, ...])
 def summary_rows(scenario: str, runs: list[Run], final: int) -> list[list[str]]:
     pts = [r.points[final] for r in runs]
     ratios = _ratios(pts)
+    reference = "fit_batch"
+    if scenario == "level_drive" and not ratios:
+        ratios = _ratios(pts, "plain")
+        reference = "plain Li-Griffiths (fit_batch failed on every seed)"
     online = [p.online for p in pts]
     online_max = [p.online_max for p in pts]
     all_cal = all(v is not None for v in online)
@@ -236,12 +255,17 @@ def summary_rows(scenario: str, runs: list[Run], final: int) -> list[list[str]]:
     else:
         target = f"ratio <= {RATIO_TARGET:g} (every seed)"
         met = r_max is not None and len(ratios) == len(pts) and r_max <= RATIO_TARGET
+    ls_ratios = [p.ls_now / p.batch for p in pts
+                 if p.ls_now is not None and p.batch is not None and p.batch > 0]
+    ls_cell = (f"{median(ls_ratios):.2f} / {max(ls_ratios):.2f}" if ls_ratios else "-")
     under = [stays_under(r, STAY_UNDER_DEG) for r in runs]
-    under_med = _med([None if u is None else float(u) for u in under])
+    under_med = statistics.median_high([math.inf if u is None else u for u in under])
+    under_med = None if math.isinf(under_med) else under_med
     under_worst = "never" if any(u is None for u in under) else str(max(under))
     return [[
-        scenario, str(final), _f(r_med, 2), _f(r_max, 2), _f(_med(online)), _f(worst_rms),
-        _f(worst_max), target, "yes" if met else "NO",
+        scenario, str(final), reference, _f(r_med, 2), _f(r_max, 2), _f(_med(online)),
+        _f(worst_rms),
+        _f(worst_max), target, "yes" if met else "NO", ls_cell,
         "never" if under_med is None else f"{under_med:g}", under_worst,
     ]]
 
@@ -251,15 +275,18 @@ def plot(all_runs: dict[str, list[Run]], checkpoints: tuple[int, ...], path: Pat
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     fig, axes = plt.subplots(1, len(all_runs), figsize=(5 * len(all_runs), 4), sharey=True)
     for ax, (scenario, runs) in zip(np.atleast_1d(axes), all_runs.items(), strict=True):
-        for key, label, style in (("online", "online", "o-"), ("batch", "batch (fit_batch)", "s--"),
+        for key, label, style in (("online", "online (calibration in force)", "o-"),
+                                  ("ls_now", "online LS of all samples so far", "x-."),
+                                  ("batch", "batch (fit_batch)", "s--"),
                                   ("plain", "plain Li-Griffiths", "^:")):
             xs, ys = [], []
             for cp in checkpoints:
                 vals = [getattr(r.points[cp], key) for r in runs if cp in r.points]
-                if key == "plain" and all(v is None for v in vals):
+                if all(v is None for v in vals):
                     continue
                 m = _med(vals)
                 if m is not None:
@@ -270,10 +297,13 @@ def plot(all_runs: dict[str, list[Run]], checkpoints: tuple[int, ...], path: Pat
         ax.axhline(STAY_UNDER_DEG, color="grey", lw=0.8)
         ax.set_xscale("log")
         ax.set_yscale("log")
+        ax.set_xticks(list(checkpoints))
+        ax.set_xticklabels([str(c) for c in checkpoints], rotation=45)
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.set_title(scenario)
         ax.set_xlabel("samples seen")
         ax.grid(True, which="both", alpha=0.3)
-        ax.legend()
+        ax.legend(fontsize="small")
     np.atleast_1d(axes)[0].set_ylabel("RMS heading error, deg (median over seeds)")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -317,20 +347,30 @@ def main(argv: list[str] | None = None) -> int:
         per_seed = []
         for r in runs:
             p = r.points[final]
-            ratio = (p.online / p.batch if p.online is not None and p.batch else None)
-            per_seed.append([r.seed, _f(p.online), _f(p.online_max), _f(p.batch)]
-                            + ([_f(p.plain)] if scenario == "level_drive" else [])
-                            + [_f(ratio, 2), p.state, r.final_message])
+            ratio = _ratios([p])
+            extra = []
+            if scenario == "level_drive":
+                plain_ratio = _ratios([p], "plain")
+                extra = [_f(p.plain), _f(plain_ratio[0], 2) if plain_ratio else "-"]
+            per_seed.append([r.seed, _f(p.online), _f(p.online_max), _f(p.batch),
+                             _f(ratio[0], 2) if ratio else "-", *extra, p.state,
+                             r.final_message])
+        if scenario in _FAILURES:
+            print(f"First batch failure: {_FAILURES[scenario]}\n")
         print(f"Per seed at {final} samples:\n")
-        print(table(["seed", "online RMS deg", "online max deg", "batch RMS deg"]
-                    + (["plain LG RMS deg"] if scenario == "level_drive" else [])
-                    + ["ratio", "state/model", "last estimator message"], per_seed))
+        print(table(["seed", "online RMS deg", "online max deg", "batch RMS deg",
+                     "ratio online/batch"]
+                    + (["plain LG RMS deg", "ratio online/plain"]
+                       if scenario == "level_drive" else [])
+                    + ["state/model", "last estimator message"], per_seed))
         print()
         summary += summary_rows(scenario, runs, final)
     print("### Summary once coverage is complete (final checkpoint)\n")
-    print(table(["scenario", "samples", "ratio online/batch (median)", "ratio (max over seeds)",
+    print(table(["scenario", "samples", "reference", "ratio online/reference (median)",
+                 "ratio (max over seeds)",
                  "online RMS deg (median)", "online RMS deg (worst)", "online max deg (worst)",
-                 "target", "met", "samples until online stays < 1 deg (median)",
+                 "target", "met", "online LS of all samples / batch (median / max)",
+                 "samples until online stays < 1 deg (median_high)",
                  "(worst seed)"], summary))
     print("\nFor the level drive the batch fits are 3-D ellipsoid fits of nearly planar data "
           "and are expected to be much worse; the ratio is reported but the target there is "

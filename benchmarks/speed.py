@@ -200,7 +200,12 @@ def bench_vectorised(n_base: int, tiles: int, n_rls: int, reps: int) -> None:
 
 # ------------------------------------------------------------------ memory
 def _rss_mb() -> tuple[float, float]:
-    """(current RSS, peak RSS) in MB of this process (Linux /proc, else getrusage)."""
+    """(current RSS, peak RSS) in MB of this process.
+
+    Linux: ``VmRSS`` and ``VmHWM`` of /proc/self/status. ``getrusage().ru_maxrss``
+    is only the fallback: on Linux it survives fork + exec, so a child would report
+    the parent's peak. Elsewhere the current RSS is NaN.
+    """
     cur = peak = float("nan")
     try:
         with open("/proc/self/status", encoding="utf-8") as f:
@@ -210,7 +215,11 @@ def _rss_mb() -> tuple[float, float]:
                 elif line.startswith("VmHWM:"):
                     peak = int(line.split()[1]) / 1024.0
     except OSError:
+        pass
+    if peak != peak:  # no /proc: ru_maxrss (KiB on Linux, bytes on macOS)
         peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+        if sys.platform == "darwin":
+            peak /= 1024.0
     return cur, peak
 
 
@@ -271,7 +280,8 @@ def bench_memory(total: int, chunk: int) -> None:
     d_tr = tr[total]["traced_mb"] - tr[first]["traced_mb"]
     print(f"### Memory: `update_many` over {total / 1e6:g} M samples in chunks of {chunk} "
           "(fresh child processes)\n")
-    print(table(["samples fed", "RSS MB", "peak RSS MB", "tracemalloc current MB",
+    print(table(["samples fed", "RSS MB (VmRSS)", "peak RSS MB (VmHWM)",
+                 "tracemalloc current MB",
                  "tracemalloc peak MB (since previous row)"], rows))
     print(f"\nGrowth from {first / 1e6:g} M to {total / 1e6:g} M samples: peak RSS "
           f"{d_rss:+.1f} MB, traced {d_tr:+.3f} MB. The row at 0 includes the interpreter, "

@@ -25,12 +25,12 @@ import json
 import math
 import os
 import sys
-import tempfile
 from datetime import UTC, datetime
 from typing import Any
 
 from magsphere import demo
 from magsphere.csvlog import LogData, LogFormatError, read_log
+from magsphere.persistence import record_json, write_text_atomic
 from magsphere.settings import load_estimator_config
 from online.config import ConfigError, EstimatorConfig
 from online.estimator import Decision, OnlineCalibrator
@@ -158,22 +158,6 @@ def _counters_text(est: OnlineCalibrator) -> str:
     )
 
 
-def _write_text_atomic(path: str, text: str) -> None:
-    """Write a whole file so that a reader never sees half of it."""
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix=".magsphere-", suffix=".tmp", dir=folder)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
-
-
 def _failure_record(
     est: OnlineCalibrator, decision: Decision, field_strength: float | None
 ) -> dict[str, Any]:
@@ -224,12 +208,12 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     else:
         record = _failure_record(est, decision, field_strength)
         code = EXIT_NO_CALIBRATION
-    text = json.dumps(record, indent=2) + "\n"
+    text = record_json(record)
     if args.output is None:
         sys.stdout.write(text)
     else:
         try:
-            _write_text_atomic(args.output, text)
+            write_text_atomic(args.output, text)
         except OSError as exc:
             raise _UsageError(
                 f"--output: cannot write {args.output}: {exc.strerror or exc}"
