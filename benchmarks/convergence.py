@@ -377,7 +377,10 @@ def main(argv: list[str] | None = None) -> int:
           f"the online RMS error <= {LEVEL_TARGET_DEG:g} deg.")
     if args.plot:
         plot(all_runs, checkpoints, args.plot_path)
-        print(f"\nPlot written to {args.plot_path}")
+        shown = args.plot_path.resolve()
+        if shown.is_relative_to(REPO_ROOT):
+            shown = shown.relative_to(REPO_ROOT)
+        print(f"\nPlot written to {shown}")
     print(f"\nTotal benchmark time {time.perf_counter() - t0:.1f} s.")
     return 0
 

@@ -30,12 +30,12 @@ class EstimatorConfig:
     prior_weight_samples: float = 2000.0
     #: Evaluate a candidate fit every this many samples while none is in force ...
     evaluate_every: int = 100
-    #: ... and every this many once a calibration is in force (change detection
-    #: runs at each of these) ...
+    #: Once a calibration is in force, the next evaluation comes when the
+    #: effective sample count grew by ``evaluate_growth`` (a sample moves the fit
+    #: by ~1/n, so fitting more often only costs time), but no later than
+    #: ``evaluate_every_accepted`` samples (change detection runs at each), where
+    #: a new candidate is fitted only if the count grew by ``evaluate_growth``.
     evaluate_every_accepted: int = 1500
-    #: ... where a new candidate is only fitted once the effective sample count
-    #: grew by this fraction since the last one (a sample moves the fit by ~1/n, so
-    #: fitting more often only costs time). 0 fits at every evaluation.
     evaluate_growth: float = 0.1
     #: Samples folded into the information matrix per block (a read always flushes).
     block_size: int = 64
@@ -58,6 +58,11 @@ class EstimatorConfig:
     #: this fraction of the field strength (standard deviation), i.e. the vehicle
     #: must roll or pitch a little, or the z offset is not observable.
     min_plane_z_spread: float = 0.01
+    #: Plane and sphere models: what they leave unexplained beyond the full model's
+    #: residual (relative magnitude error) is counted as this many radians of heading
+    #: error per unit in the heading uncertainty. Simulations (benchmarks/convergence)
+    #: show the real error of an offset-only fit is several times its residual.
+    restricted_model_error_factor: float = 3.0
     #: Largest accepted condition number of the (Jacobi-scaled) information of the
     #: fitted model's parameters.
     max_condition: float = 1.0e7
@@ -128,7 +133,8 @@ class EstimatorConfig:
             "min_coverage_sphere", "<= min_coverage_ellipsoid", self,
         )
         for name in (
-            "min_cell_samples", "max_condition", "min_plane_z_spread", "max_fit_error",
+            "min_cell_samples", "max_condition", "min_plane_z_spread",
+            "restricted_model_error_factor", "max_fit_error",
             "outlier_gate", "outlier_sigmas", "outlier_gate_min", "cold_outlier_gate",
             "max_heading_uncertainty_deg", "max_plane_elevation_spread_deg",
         ):

@@ -69,6 +69,10 @@ class CoverageMap:
         self._sum[:] = 0.0
         self.add(means, w)
 
+    def means(self) -> tuple[np.ndarray, np.ndarray]:
+        """Mean raw sample (K, 3) and weight (K,) of every occupied fine cell."""
+        return self._means()
+
     def _means(self) -> tuple[np.ndarray, np.ndarray]:
         keep = self._weight > 0
         w = self._weight[keep]

@@ -45,7 +45,7 @@ import numpy as np
 
 from . import plane, quadric
 from .config import EstimatorConfig
-from .coverage import CoverageMap
+from .coverage import COARSE_BANDS, COARSE_SECTORS, CoverageMap, cell_index
 from .extraction import calibration_from_ellipsoid, symmetric_sqrt
 from .types import (
     Calibration,
@@ -178,6 +178,10 @@ class OnlineCalibrator:
         self._n_fit = 0  # samples in the fit since the last restart
         self._gating = True
         self._gate_ref: tuple[np.ndarray, np.ndarray] | None = None  # cold-start gate
+        # coarse cells the calibration in force was fitted on (None: all of them);
+        # only samples in these cells are gated: elsewhere a sample is news, not an
+        # outlier, since the calibration is an extrapolation there
+        self._gate_cells: np.ndarray | None = None
         self.n_outliers = 0
         self.n_disturbed = 0
         self.n_non_finite = 0
@@ -394,7 +398,11 @@ class OnlineCalibrator:
                 # restricted model's residual is systematic, so it gets the wide gate)
                 gate = min(max(cfg.outlier_sigmas * cal.quality.fit_error, cfg.outlier_gate_min),
                            cfg.outlier_gate)
-            return _off_shell(raw, cal.offset, cal.matrix / cal.field_strength, gate)
+            flags = _off_shell(raw, cal.offset, cal.matrix / cal.field_strength, gate)
+            if self._gate_cells is not None and np.any(flags):
+                cells = cell_index(raw - cal.offset, COARSE_BANDS, COARSE_SECTORS)
+                flags &= self._gate_cells[cells]
+            return flags
         if cal is None and self._gate_ref is not None:
             return _off_shell(raw, *self._gate_ref, cfg.cold_outlier_gate)
         return np.zeros(raw.shape[0], dtype=bool)
@@ -537,7 +545,13 @@ class OnlineCalibrator:
     # ------------------------------------------------------------ evaluation
     def _evaluate(self, *, force: bool = False) -> Decision:
         cfg = self.config
-        every = cfg.evaluate_every if self.calibration is None else cfg.evaluate_every_accepted
+        every = cfg.evaluate_every
+        if self.calibration is not None:
+            # fit again once the effective sample count grew by evaluate_growth,
+            # within [evaluate_every, evaluate_every_accepted] samples from now
+            n_eff = self._n_fit if self._lam >= 1.0 else min(self._n_fit, 1.0 / (1.0 - self._lam))
+            every = int(min(max(cfg.evaluate_growth * n_eff, cfg.evaluate_every),
+                            cfg.evaluate_every_accepted))
         self._next_eval = self.n_arrived + every
         self.n_evaluations += 1
         if self.calibration is not None and self._bad_ema > cfg.change_outlier_fraction:
@@ -572,6 +586,16 @@ class OnlineCalibrator:
         self._apply(decision)
         self._last_decision = decision
         return decision
+
+    def _covered_cells(self, center: np.ndarray) -> np.ndarray | None:
+        """Coarse cells holding data about ``center`` (None when all are covered)."""
+        if self._coverage is None:
+            return None
+        cov = CoverageMap(center)
+        means, w = self._coverage.means()
+        cov.add(means, w)
+        cells = cov.coarse_weights() >= self.config.min_cell_samples
+        return None if np.all(cells) else cells
 
     def _restart_fit(self) -> Decision:
         """Persistent residuals under the calibration in force: fit again from scratch.
@@ -669,7 +693,7 @@ class OnlineCalibrator:
             # size in radians
             floor = 0.0 if full_fit_error is None else full_fit_error
             model_error = math.sqrt(max(fit_error * fit_error - floor * floor, 0.0))
-            unc = math.hypot(unc, math.degrees(model_error))
+            unc = math.hypot(unc, cfg.restricted_model_error_factor * math.degrees(model_error))
         return _Candidate(
             self._n_fit, model, coverage, ellipsoid=e, condition=condition,
             fit_error=fit_error, heading_uncertainty_deg=unc, tilt_aided=tilt_aided,
@@ -774,7 +798,13 @@ class OnlineCalibrator:
             self.model = d.model
             self.n_acceptances += 1
             self._gating = True
-            if self._lam < 1.0 and self.config.prior_weight_samples > 0:
+            self._gate_cells = self._covered_cells(d.candidate.offset)
+            if (
+                self._lam < 1.0 and self.config.prior_weight_samples > 0
+                and self.last_coverage >= self.config.min_coverage_ellipsoid
+            ):
+                # re-anchor the prior only on a calibration the data alone support;
+                # anchoring on fits that lean on the prior would let it random-walk
                 self._z_prior = self._prior_information(d.candidate.ellipsoid)
                 self._prior_set_at = self.n_decided
         message = d.message

@@ -1,0 +1,331 @@
+"""Configuration of ``magsphere run``: TOML tables -> frozen dataclasses.
+
+Precedence: built-in defaults < the file given with ``--config`` < command-line
+flags (``--vehicle``, ``--listen``, ``--connect``, ``--state-dir``, ``--encoding``,
+``--field-strength``). Everything is validated at start; a problem raises
+:class:`online.config.ConfigError` naming the table and key. ``configs/service.toml``
+documents every option.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import difflib
+import math
+import os
+import tomllib
+import typing
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+import numpy as np
+
+from magsphere.settings import estimator_config_from_table
+from online.config import ConfigError, EstimatorConfig
+from online.heading_filter import HeadingFilterConfig
+
+ENCODINGS = ("json", "binary")
+TRANSPORTS = ("zenoh", "can")
+
+
+@dataclass(frozen=True)
+class ServiceSection:
+    """``[service]``: what the service is and where it keeps its state."""
+
+    #: Vehicle id used in the keys; "*" serves a fleet (one estimator per vehicle).
+    vehicle: str = "demo"
+    #: "zenoh" or "can": where frames come from and go to.
+    transport: str = "zenoh"
+    #: Folder of the persisted calibration records (one file per vehicle).
+    state_dir: str = "./state"
+    #: Encoding of everything published: "json" or "binary".
+    encoding: str = "json"
+    #: Expected |field| after correction in ``units``; 0 = unknown (raw units).
+    field_strength: float = 0.0
+    #: Unit of field_strength (recorded in the calibration).
+    units: str = "uT"
+    #: "symmetric" or "seed" (the paper's K^-1).
+    convention: str = "symmetric"
+    #: Seconds between status messages (published and logged).
+    status_period_s: float = 5.0
+    #: Sensor-to-body (FRD) rotation/permutation applied to raw magnetometer values.
+    mount: tuple[tuple[float, ...], ...] = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+    #: Same for the accelerometer and gyro.
+    imu_mount: tuple[tuple[float, ...], ...] = (
+        (1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)
+    )
+    #: An accelerometer sample older than this (s) before a magnetometer sample is
+    #: not used for tilt compensation (the heading then says "level assumed").
+    pair_max_gap_s: float = 0.2
+    #: Bound of the queue between the transport threads and the estimator; when it
+    #: is full the oldest frame is dropped (counted) and the newest kept.
+    queue_size: int = 10_000
+    #: Most vehicles one process serves in fleet mode (more are counted, dropped).
+    max_vehicles: int = 1000
+
+    def __post_init__(self) -> None:
+        bad = any(c in self.vehicle for c in "/?#$ ") or (
+            "*" in self.vehicle and self.vehicle != "*"
+        )
+        if not self.vehicle or bad:
+            raise ConfigError(f"service.vehicle: not a usable vehicle id: {self.vehicle!r}")
+        _one_of("service.transport", self.transport, TRANSPORTS)
+        _one_of("service.encoding", self.encoding, ENCODINGS)
+        _one_of("service.convention", self.convention, ("symmetric", "seed"))
+        if not (math.isfinite(self.field_strength) and self.field_strength >= 0):
+            raise ConfigError(f"service.field_strength: must be >= 0, got {self.field_strength!r}")
+        _positive("service.status_period_s", self.status_period_s)
+        _positive("service.pair_max_gap_s", self.pair_max_gap_s)
+        for name in ("queue_size", "max_vehicles"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"service.{name}: must be >= 1, got {getattr(self, name)!r}")
+        for name in ("mount", "imu_mount"):
+            m = np.array(getattr(self, name), dtype=float)
+            if m.shape != (3, 3) or not np.allclose(m @ m.T, np.eye(3), atol=1e-6) or (
+                abs(np.linalg.det(m) - 1.0) > 1e-6
+            ):
+                raise ConfigError(
+                    f"service.{name}: must be a 3x3 rotation (orthonormal, det +1), got "
+                    f"{getattr(self, name)!r}"
+                )
+
+
+@dataclass(frozen=True)
+class LocationSection:
+    """``[location]``: where the vehicle is, for the declination (true heading).
+
+    Leave the table out to publish no true heading (it is never guessed).
+    """
+
+    latitude_deg: float = math.nan
+    longitude_deg: float = math.nan
+    altitude_m: float = 0.0
+    #: "YYYY-MM-DD", or "today" (the date at start).
+    date: str = "today"
+
+    @property
+    def configured(self) -> bool:
+        return math.isfinite(self.latitude_deg) and math.isfinite(self.longitude_deg)
+
+    def when(self) -> datetime.date:
+        if self.date == "today":
+            return datetime.datetime.now(datetime.UTC).date()
+        try:
+            return datetime.date.fromisoformat(self.date)
+        except ValueError:
+            raise ConfigError(f"location.date: not YYYY-MM-DD or 'today': {self.date!r}") from None
+
+    def __post_init__(self) -> None:
+        if self.configured:
+            if not -90 <= self.latitude_deg <= 90:
+                raise ConfigError(f"location.latitude_deg: out of range: {self.latitude_deg!r}")
+            if not -180 <= self.longitude_deg <= 360:
+                raise ConfigError(f"location.longitude_deg: out of range: {self.longitude_deg!r}")
+            self.when()
+
+
+@dataclass(frozen=True)
+class KeysSection:
+    """``[zenoh.keys]``: key templates; ``{vehicle}`` is replaced by the vehicle id."""
+
+    raw: str = "vehicle/{vehicle}/mag/raw"
+    accel: str = "vehicle/{vehicle}/imu/accel"
+    gyro: str = "vehicle/{vehicle}/imu/gyro"
+    heading: str = "vehicle/{vehicle}/heading"
+    compensated: str = "vehicle/{vehicle}/mag/compensated"
+    calibration: str = "vehicle/{vehicle}/mag/calibration"
+    status: str = "vehicle/{vehicle}/mag/status"
+    alive: str = "vehicle/{vehicle}/alive/magsphere"
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if "{vehicle}" not in v:
+                raise ConfigError(f"zenoh.keys.{f.name}: must contain '{{vehicle}}', got {v!r}")
+
+
+@dataclass(frozen=True)
+class ZenohSection:
+    """``[zenoh]``: the session. Multicast scouting is always off."""
+
+    #: "peer" (embedded, listening) or "client" (to a router).
+    mode: str = "peer"
+    listen: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    connect: tuple[str, ...] = ()
+    #: Zenoh's own JSON5 config (TLS, access control, user/password), passed through.
+    config_file: str = ""
+    #: Client mode: how long to try the router at start (ms).
+    connect_timeout_ms: int = 2000
+    #: Subscribe to the accelerometer / gyro streams.
+    accel: bool = True
+    gyro: bool = False
+    keys: KeysSection = field(default_factory=KeysSection)
+
+    def __post_init__(self) -> None:
+        _one_of("zenoh.mode", self.mode, ("peer", "client"))
+        if self.mode == "client" and not self.connect:
+            raise ConfigError("zenoh.connect: client mode needs at least one router endpoint")
+
+
+@dataclass(frozen=True)
+class CanSection:
+    """``[can]``: the bus (socketcan on a vehicle, virtual in tests)."""
+
+    interface: str = "socketcan"
+    channel: str = "can0"
+    bitrate: int = 0
+    #: DBC describing the frames; empty = the shipped configs/magsphere.dbc.
+    dbc: str = ""
+    #: Heading frames sent back on the bus per second (0 = one per raw sample).
+    heading_rate_hz: float = 10.0
+    reconnect_delay_s: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.interface == "udp_multicast":
+            raise ConfigError("can.interface: udp_multicast is not supported (multicast)")
+        if not (math.isfinite(self.heading_rate_hz) and self.heading_rate_hz >= 0):
+            raise ConfigError(f"can.heading_rate_hz: must be >= 0, got {self.heading_rate_hz!r}")
+        _positive("can.reconnect_delay_s", self.reconnect_delay_s)
+
+
+@dataclass(frozen=True)
+class ServiceConfig:
+    """The whole configuration of ``magsphere run``."""
+
+    service: ServiceSection = field(default_factory=ServiceSection)
+    location: LocationSection = field(default_factory=LocationSection)
+    zenoh: ZenohSection = field(default_factory=ZenohSection)
+    can: CanSection = field(default_factory=CanSection)
+    gyro: HeadingFilterConfig = field(default_factory=HeadingFilterConfig)
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+
+
+def _one_of(name: str, value: str, allowed: tuple[str, ...]) -> None:
+    if value not in allowed:
+        raise ConfigError(f"{name}: must be one of {', '.join(allowed)}; got {value!r}")
+
+
+def _positive(name: str, value: float) -> None:
+    if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+        raise ConfigError(f"{name}: must be a positive number, got {value!r}")
+
+
+def _coerce(where: str, hint: Any, value: Any) -> Any:
+    """Check a TOML value against a dataclass field type (and convert lists)."""
+    origin = typing.get_origin(hint)
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: expected true or false, got {value!r}")
+        return value
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if hint is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: expected a string, got {value!r}")
+        return value
+    if origin is tuple:
+        if not isinstance(value, list):
+            raise ConfigError(f"{where}: expected a list, got {value!r}")
+        inner = typing.get_args(hint)[0]
+        return tuple(_coerce(f"{where}[{i}]", inner, v) for i, v in enumerate(value))
+    raise ConfigError(f"{where}: unsupported setting type {hint!r}")
+
+
+def _from_table(cls: type, table: Any, where: str) -> Any:
+    if not isinstance(table, dict):
+        raise ConfigError(f"{where}: must be a table, got {type(table).__name__}")
+    hints = typing.get_type_hints(cls)
+    names = [f.name for f in fields(cls)]
+    values: dict[str, Any] = {}
+    for key, value in table.items():
+        if key not in names:
+            close = difflib.get_close_matches(key, names, n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise ConfigError(f"{where}: unknown key {key!r}{hint}")
+        h = hints[key]
+        if dataclasses.is_dataclass(h):
+            values[key] = _from_table(h, value, f"{where}.{key}")
+        else:
+            values[key] = _coerce(f"{where}.{key}", h, value)
+    try:
+        return cls(**values)
+    except ConfigError:
+        raise
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{where}: {exc}") from None
+
+
+def config_from_document(doc: dict[str, Any], source: str = "config") -> ServiceConfig:
+    """ServiceConfig from a parsed TOML document (unknown tables/keys refused)."""
+    sections = {f.name: f for f in fields(ServiceConfig)}
+    values: dict[str, Any] = {}
+    for name, table in doc.items():
+        if name not in sections:
+            close = difflib.get_close_matches(name, list(sections), n=1)
+            hint = f" (did you mean [{close[0]}]?)" if close else ""
+            raise ConfigError(f"{source}: unknown table [{name}]{hint}")
+        if name == "estimator":
+            values[name] = estimator_config_from_table(table, f"{source}: [estimator]")
+        else:
+            cls = typing.get_type_hints(ServiceConfig)[name]
+            values[name] = _from_table(cls, table, f"{source}: {name}")
+    return ServiceConfig(**values)
+
+
+def load_service_config(path: str | None) -> ServiceConfig:
+    """Read a TOML file (None: all defaults)."""
+    if path is None:
+        return ServiceConfig()
+    try:
+        with open(path, "rb") as fh:
+            doc = tomllib.load(fh)
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: settings file not found") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read settings file: {exc.strerror or exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    return config_from_document(doc, os.fspath(path))
+
+
+def apply_flags(
+    cfg: ServiceConfig,
+    *,
+    vehicle: str | None = None,
+    listen: list[str] | None = None,
+    connect: list[str] | None = None,
+    state_dir: str | None = None,
+    encoding: str | None = None,
+    field_strength: float | None = None,
+) -> ServiceConfig:
+    """Command-line flags over the file (only the flags given)."""
+    svc, zen = cfg.service, cfg.zenoh
+    svc_changes: dict[str, Any] = {}
+    if vehicle is not None:
+        svc_changes["vehicle"] = vehicle
+    if state_dir is not None:
+        svc_changes["state_dir"] = state_dir
+    if encoding is not None:
+        svc_changes["encoding"] = encoding
+    if field_strength is not None:
+        svc_changes["field_strength"] = float(field_strength)
+    zen_changes: dict[str, Any] = {}
+    if listen:
+        zen_changes["listen"] = tuple(listen)
+    if connect:
+        zen_changes["connect"] = tuple(connect)
+    try:
+        return dataclasses.replace(
+            cfg,
+            service=dataclasses.replace(svc, **svc_changes) if svc_changes else svc,
+            zenoh=dataclasses.replace(zen, **zen_changes) if zen_changes else zen,
+        )
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"command line: {exc}") from None
