@@ -8,12 +8,14 @@ Subcommands:
     Every sample through the online estimator in order; one CSV row per sample.
 ``demo``
     A simulated vehicle through the online estimator (no hardware).
-``run``, ``simulate``
-    Registered, not implemented yet in this version (exit 2 with a message).
+``run --config FILE``
+    The calibration service (Zenoh or CAN in and out).
+``simulate``
+    A simulated vehicle publishing raw frames (Zenoh, or a CAN log file).
 
 Exit codes: 0 a calibration is in force ("accepted"); 3 the log gives no
 acceptable calibration (the record or stderr says why); 2 unreadable input,
-unusable arguments or settings, or a subcommand not implemented yet.
+unusable arguments or settings.
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ import sys
 from datetime import UTC, datetime
 from typing import Any
 
-from magsphere import demo
+from magsphere import demo, run, simulate
 from magsphere.csvlog import LogData, LogFormatError, read_log
 from magsphere.persistence import record_json, write_text_atomic
 from magsphere.settings import load_estimator_config
@@ -46,7 +48,6 @@ EXIT_NO_CALIBRATION = 3
 REPLAY_COLUMNS = ("t", "state", "heading_deg", "cx", "cy", "cz", "offset_x", "offset_y", "offset_z")
 REPLAY_EXTRA_COLUMNS = ("uncertainty_deg", "model")
 
-_NOT_IMPLEMENTED = "not implemented yet in this version"
 _RERUN_MESSAGE = "--rerun-save: Rerun output is not available in this version"
 
 
@@ -310,11 +311,6 @@ def _cmd_replay(args: argparse.Namespace) -> int:
 
 
 # ----------------------------------------------------------------- not yet
-def _cmd_not_implemented(args: argparse.Namespace) -> int:
-    _err(f"magsphere {args.command}: {_NOT_IMPLEMENTED} (only 'fit' and 'replay' are available)")
-    return EXIT_ERROR
-
-
 # ----------------------------------------------------------------- parser
 def _add_estimator_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
@@ -343,7 +339,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="magsphere",
         description="Online three-axis magnetometer calibration.",
         epilog="exit codes: 0 calibration accepted, 3 no acceptable calibration, "
-               "2 unreadable input, bad arguments or not implemented",
+               "2 unreadable input or bad arguments",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
@@ -381,16 +377,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     demo.add_parser(sub)
 
-    for name, what in (
-        ("run", "the calibration service (Zenoh or CAN in and out)"),
-        ("simulate", "a simulated vehicle publishing raw frames"),
-    ):
-        p = sub.add_parser(
-            name, help=f"{what}: {_NOT_IMPLEMENTED}",
-            description=f"{what[0].upper()}{what[1:]}. This subcommand is {_NOT_IMPLEMENTED}: "
-                        "it takes any arguments, does nothing and exits with status 2.",
-        )
-        p.set_defaults(handler=_cmd_not_implemented, accepts_anything=True)
+    run.add_parser(sub)
+    simulate.add_parser(sub)
     return parser
 
 
@@ -398,9 +386,7 @@ def main(argv: list[str] | None = None) -> int:
     """Run the command line; returns the exit status (0, 2 or 3)."""
     parser = build_parser()
     try:
-        args, extra = parser.parse_known_args(argv)
-        if extra and not getattr(args, "accepts_anything", False):
-            parser.error(f"unrecognized arguments: {' '.join(extra)}")
+        args = parser.parse_args(argv)
     except SystemExit as exc:  # argparse: --help (0) or a usage error (2)
         return exc.code if isinstance(exc.code, int) else EXIT_ERROR
     try:

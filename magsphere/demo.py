@@ -1,11 +1,13 @@
-"""``magsphere demo``: a simulated vehicle through the online estimator, no hardware.
+"""``magsphere demo``: the main job end to end, no router, no hardware.
 
-A vehicle with a distorted magnetometer (the seed paper's error model with a
-random soft and hard iron) is driven through a figure-8 calibration motion and
-then a level drive; every sample goes through :class:`OnlineCalibrator` one by
-one, as the service would feed it. Every ``--every`` samples a line shows the
-state, the model and the heading error the calibration in force leaves (the
-simulator knows the truth), next to the estimator's own 1-sigma uncertainty.
+It starts the service (``magsphere run``, a Zenoh peer listening on loopback
+tcp/127.0.0.1:7447, state in a temporary folder) in a child process, then
+publishes a simulated vehicle to it (``magsphere simulate``: a figure-8
+calibration motion, then a level drive, through a random soft and hard iron)
+and prints the heading error the service's published headings have against the
+simulator's truth as the calibration converges. It stops by itself (or on
+Ctrl-C) and stops the service. ``--offline`` runs the estimator in-process
+instead, printing the heading error of the calibration in force.
 """
 
 from __future__ import annotations
@@ -68,19 +70,66 @@ def run(samples_fig8: int, samples_drive: int, every: int, seed: int, out=sys.st
     return 0 if est.state is EstimatorState.ACCEPTED else 3
 
 
+def run_end_to_end(endpoint: str, samples: int, speed: float, seed: int,
+                   out=sys.stdout) -> int:
+    """Service in a child process + simulated vehicle over Zenoh on loopback."""
+    import signal
+    import subprocess
+    import tempfile
+
+    from magsphere import simulate
+
+    with tempfile.TemporaryDirectory(prefix="magsphere-demo-") as state:
+        cmd = [sys.executable, "-m", "magsphere", "run", "--vehicle", "demo", "--listen",
+               endpoint, "--state-dir", state, "--field-strength", str(FIELD_UT),
+               "--log-level", "WARNING"]
+        out.write(f"service: {' '.join(cmd[1:])}\n")
+        child = subprocess.Popen(cmd)
+        try:
+            args = argparse.Namespace(
+                vehicle="demo", vehicles=1, connect=[endpoint], listen=None,
+                scenario="figure8+level", samples=samples, rate_hz=50.0, speed=speed,
+                encoding="json", gyro=False, seed=seed, noise=0.005, watch=True, wait_s=15.0,
+                can_log=None)
+            out.write(f"simulated vehicle: figure-8 then level drive, {samples} samples at "
+                      f"50 Hz, played at {speed:g}x\n")
+            code = simulate.main(args)
+        except KeyboardInterrupt:
+            code = 130
+        finally:
+            child.send_signal(signal.SIGTERM)
+            try:
+                child.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                child.kill()
+                child.wait()
+        out.write(f"service stopped (exit {child.returncode})\n")
+        return code
+
+
 def add_parser(sub: argparse._SubParsersAction) -> None:
     """Register ``demo`` on the CLI's subparsers."""
     p = sub.add_parser(
-        "demo", help="a simulated vehicle through the online estimator (no hardware)",
+        "demo", help="service + simulated vehicle over Zenoh on loopback (no hardware)",
         description=__doc__.split("\n\n")[1].replace("\n", " "),
     )
-    p.add_argument("--figure8-samples", type=int, default=1500, metavar="N")
-    p.add_argument("--drive-samples", type=int, default=3000, metavar="N")
+    p.add_argument("--endpoint", default="tcp/127.0.0.1:7447",
+                   help="loopback endpoint the service listens on")
+    p.add_argument("--samples", type=int, default=4500, metavar="N")
+    p.add_argument("--speed", type=float, default=10.0, help="times real time (default 10)")
+    p.add_argument("--offline", action="store_true",
+                   help="run the estimator in-process (no Zenoh, no service)")
     p.add_argument("--every", type=int, default=250, metavar="N",
-                   help="print a line every N samples (default 250 = 5 s)")
+                   help="--offline: print a line every N samples (default 250 = 5 s)")
     p.add_argument("--seed", type=int, default=1)
-    p.set_defaults(handler=lambda a: run(a.figure8_samples, a.drive_samples,
-                                         max(1, a.every), a.seed))
+
+    def handler(a: argparse.Namespace) -> int:
+        if a.offline:
+            first = max(a.samples // 3, 1)
+            return run(first, a.samples - first, max(1, a.every), a.seed)
+        return run_end_to_end(a.endpoint, a.samples, a.speed, a.seed)
+
+    p.set_defaults(handler=handler)
 
 
 __all__ = ["add_parser", "run"]

@@ -63,6 +63,8 @@ class ServiceSection:
     queue_size: int = 10_000
     #: Most vehicles one process serves in fleet mode (more are counted, dropped).
     max_vehicles: int = 1000
+    #: Fuse a gyro stream with the magnetic heading (Kalman filter, table [gyro]).
+    gyro_fusion: bool = False
 
     def __post_init__(self) -> None:
         bad = any(c in self.vehicle for c in "/?#$ ") or (
@@ -157,9 +159,9 @@ class ZenohSection:
     config_file: str = ""
     #: Client mode: how long to try the router at start (ms).
     connect_timeout_ms: int = 2000
-    #: Subscribe to the accelerometer / gyro streams.
+    #: Subscribe to the accelerometer stream (the gyro stream is subscribed to
+    #: when service.gyro_fusion is true).
     accel: bool = True
-    gyro: bool = False
     keys: KeysSection = field(default_factory=KeysSection)
 
     def __post_init__(self) -> None:

@@ -433,20 +433,17 @@ def test_example_config_has_every_field_at_its_default():
         assert text[i - 1].startswith("#"), name
 
 
-# --------------------------------------------------------------------- not yet / misc
-@pytest.mark.parametrize("cmd", [["run", "--config", "x.toml"], ["simulate"],
-                                 ["simulate", "--vehicle", "car1"]])
-def test_not_implemented_subcommands(capsys, cmd):
-    code, out, err = run(capsys, *cmd)
-    assert code == 2 and out == ""
-    assert "not implemented yet in this version" in err
+# --------------------------------------------------------------------- misc
+def test_run_with_a_missing_config_is_refused(capsys, tmp_path):
+    code, out, err = run(capsys, "run", "--config", tmp_path / "x.toml")
+    assert code == 2 and out == "" and "not found" in err
 
 
 def test_help_and_usage(capsys):
     code, out, _ = run(capsys, "--help")
     assert code == 0 and "fit" in out and "replay" in out
     code, out, _ = run(capsys, "run", "--help")
-    assert code == 0 and "not implemented yet in this version" in " ".join(out.split())
+    assert code == 0 and "--listen" in out and "--state-dir" in out
     assert run(capsys)[0] == 2
     assert run(capsys, "bogus")[0] == 2
     code, _, err = run(capsys, "fit", "x.csv", "--no-such-option")

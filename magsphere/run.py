@@ -1,0 +1,87 @@
+"""``magsphere run --config FILE``: the calibration service (Zenoh or CAN in and out)."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+
+from magsphere.service import Service, declination_for
+from magsphere.service_config import ENCODINGS, apply_flags, load_service_config
+from online.config import ConfigError
+
+log = logging.getLogger("magsphere.run")
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "run", help="the calibration service (Zenoh or CAN in and out)",
+        description="Run the calibration service: raw magnetometer (and accelerometer, gyro) "
+                    "frames in, compensated field, heading, calibration and status out. "
+                    "Settings: built-in defaults < --config FILE < these flags. Stops "
+                    "cleanly on SIGTERM/SIGINT (the calibration is persisted).",
+    )
+    p.add_argument("--config", metavar="FILE", help="TOML settings (see configs/service.toml)")
+    p.add_argument("--vehicle", metavar="ID", help="vehicle id in the keys ('*' = fleet)")
+    p.add_argument("--listen", action="append", metavar="ENDPOINT",
+                   help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help="Zenoh endpoint to connect to (repeatable)")
+    p.add_argument("--state-dir", metavar="DIR", help="where the calibration is persisted")
+    p.add_argument("--encoding", choices=ENCODINGS, help="of everything published")
+    p.add_argument("--field-strength", type=float, metavar="F",
+                   help="expected |field| after correction (unit from the config, default uT)")
+    p.add_argument("--duration", type=float, metavar="S",
+                   help="stop after S seconds (default: run until SIGTERM/SIGINT)")
+    p.add_argument("--log-level", default="INFO", help="logging level (default INFO)")
+    p.set_defaults(handler=main)
+
+
+def main(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.INFO),
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+                        stream=sys.stderr)
+    try:
+        cfg = apply_flags(load_service_config(args.config), vehicle=args.vehicle,
+                          listen=args.listen, connect=args.connect, state_dir=args.state_dir,
+                          encoding=args.encoding, field_strength=args.field_strength)
+        declination = declination_for(cfg)
+    except (ConfigError, ValueError) as exc:
+        sys.stderr.write(f"magsphere run: {exc}\n")
+        return 2
+    service = Service(cfg, declination_deg=declination)
+    try:
+        if cfg.service.transport == "zenoh":
+            from magsphere.zenoh_frontend import ZenohFrontend
+
+            front = ZenohFrontend(service, cfg)
+        else:
+            from magsphere.can_frontend import CanFrontend
+
+            front = CanFrontend(service, cfg)
+        service.sinks.append(front)
+        front.start()
+    except Exception as exc:  # a transport that cannot start: say why, exit 2
+        sys.stderr.write(f"magsphere run: cannot start the {cfg.service.transport} "
+                         f"transport: {exc}\n")
+        return 2
+
+    def stop(signum, _frame) -> None:
+        log.info("signal %d: stopping", signum)
+        service.stop_event.set()
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, stop)
+        signal.signal(signal.SIGINT, stop)
+    log.info("magsphere running: vehicle %s, transport %s, state in %s",
+             cfg.service.vehicle, cfg.service.transport, cfg.service.state_dir)
+    try:
+        service.run(args.duration)
+    finally:
+        front.close()
+        st = service.status()
+        log.info("stopped: received %d, used %d, dropped %s", st["received"], st["used"],
+                 st["dropped"])
+    return 0

@@ -1,0 +1,259 @@
+"""``magsphere simulate``: a simulated vehicle publishing raw frames.
+
+Over Zenoh (default) it publishes raw magnetometer, accelerometer and, with
+``--gyro``, gyro frames on the service's keys; with ``--watch`` it also
+subscribes to the service's heading and prints the heading error against the
+simulator's truth as the calibration converges. With ``--can-log FILE`` it
+writes the same drive as DBC-encoded CAN frames to a log file (candump .log,
+.asc, .blf, ... by suffix) that ``magsphere replay-can`` style tools and tests
+read back.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from magsphere import simulation as sim
+from online.types import AccelSample, GyroSample, HeadingOutput, MagSample
+
+FIELD_UT = 50.0
+SCENARIOS = ("figure8+level", "tumble", "figure8", "level", "tumble+level")
+
+
+@dataclass(frozen=True)
+class Drive:
+    """A simulated drive with truth and gyro rates (rad/s, body FRD)."""
+
+    rec: sim.Recording
+    gyro: np.ndarray
+
+
+def body_rates(rec: sim.Recording) -> np.ndarray:
+    """Body angular rates (N, 3) rad/s from the attitude truth (finite differences)."""
+    rot = Rotation.from_euler(
+        "ZYX", np.column_stack([rec.yaw_deg, rec.pitch_deg, rec.roll_deg]), degrees=True)
+    if len(rec) < 2:
+        return np.zeros((len(rec), 3))
+    rates = (rot[:-1].inv() * rot[1:]).as_rotvec() * rec.rate_hz
+    return np.vstack([rates, rates[-1:]])
+
+
+def make_drive(scenario: str, samples: int, seed: int, rate_hz: float = 50.0,
+               noise_rel: float = 0.005) -> Drive:
+    """The scenario's recording: a random (seeded) soft and hard iron distortion."""
+    rng = np.random.default_rng(seed)
+    dist = sim.Distortion.random(rng, FIELD_UT, scale_spread=0.2, max_angle_deg=5.0)
+    kw = dict(distortion=dist, noise_rel=noise_rel, rate_hz=rate_hz)
+    first = max(samples // 3, 1)
+    parts = {
+        "figure8+level": lambda: sim.concat(
+            sim.figure8(first, rng, **kw),
+            sim.level_drive(samples - first, rng, turns=max(1, (samples - first) // 600), **kw)),
+        "tumble+level": lambda: sim.concat(
+            sim.tumble(first, rng, **kw),
+            sim.level_drive(samples - first, rng, turns=max(1, (samples - first) // 600), **kw)),
+        "tumble": lambda: sim.tumble(samples, rng, **kw),
+        "figure8": lambda: sim.figure8(samples, rng, **kw),
+        "level": lambda: sim.level_drive(samples, rng, turns=max(1, samples // 600), **kw),
+    }
+    if scenario not in parts:
+        raise ValueError(f"scenario must be one of {', '.join(SCENARIOS)}, got {scenario!r}")
+    rec = parts[scenario]()
+    if scenario in ("tumble", "tumble+level"):
+        gyro = np.zeros((len(rec), 3))  # i.i.d. attitudes: no meaningful rate
+    else:
+        gyro = body_rates(rec)
+    return Drive(rec, gyro)
+
+
+def samples_at(drive: Drive, i: int, t0: float = 0.0) -> tuple[MagSample, AccelSample, GyroSample]:
+    rec = drive.rec
+    t = t0 + float(rec.t_s[i])
+    return (MagSample(t, i, rec.raw[i]), AccelSample(t, i, rec.accel[i]),
+            GyroSample(t, i, drive.gyro[i]))
+
+
+class HeadingWatch:
+    """Collects the service's headings and scores them against the truth."""
+
+    def __init__(self, drive: Drive) -> None:
+        self.truth = np.asarray(drive.rec.yaw_deg)
+        self.err = np.full(len(drive.rec), np.nan)
+        self.state = ["-"] * len(drive.rec)
+        self.received = 0
+        self.bad = 0
+        self.lock = threading.Lock()
+
+    def on_heading(self, out: HeadingOutput) -> None:
+        with self.lock:
+            self.received += 1
+            if not 0 <= out.seq < len(self.err):
+                self.bad += 1
+                return
+            self.state[out.seq] = out.state
+            if out.heading_deg is not None:
+                self.err[out.seq] = (out.heading_deg - self.truth[out.seq] + 180.0) % 360.0 - 180.0
+
+    def summary(self, upto: int, window: int) -> tuple[str, float, float, float]:
+        """(state, rms, offset, rms after offset) over the last ``window`` samples."""
+        with self.lock:
+            lo = max(0, upto - window)
+            e = self.err[lo:upto]
+            state = next((s for s in reversed(self.state[:upto]) if s != "-"), "-")
+        e = e[np.isfinite(e)]
+        if e.size == 0:
+            return state, math.nan, math.nan, math.nan
+        off = float(np.degrees(np.angle(np.mean(np.exp(1j * np.radians(e))))))
+        rest = (e - off + 180.0) % 360.0 - 180.0
+        return state, float(np.sqrt(np.mean(e**2))), off, float(np.sqrt(np.mean(rest**2)))
+
+
+def _publish_zenoh(args: argparse.Namespace, drive: Drive, out=sys.stdout) -> int:
+    from magsphere.service_config import KeysSection
+    from transport import wire
+    from transport.zenoh_io import ZenohLink, ZenohSettings, key_for
+
+    keys = KeysSection()
+    vehicles = [args.vehicle] if args.vehicles <= 1 else [
+        f"{args.vehicle}-{k:04d}" for k in range(args.vehicles)]
+    settings = ZenohSettings(mode="peer", listen=tuple(args.listen or ()),
+                             connect=tuple(args.connect or ("tcp/127.0.0.1:7447",)))
+    watch = HeadingWatch(drive)
+    enc = args.encoding
+    with ZenohLink(settings) as link:
+        pubs = {}
+        for v in vehicles:
+            pubs[v] = {name: link.publisher(key_for(t, v), wire.encode_payload(
+                MagSample(0.0, 0, (0.0, 0.0, 0.0)), enc)[1] if name == "mag" else
+                wire.encode_payload(AccelSample(0.0, 0, (0.0, 0.0, 0.0)), enc)[1]
+                if name == "accel" else
+                wire.encode_payload(GyroSample(0.0, 0, (0.0, 0.0, 0.0)), enc)[1])
+                for name, t in (("mag", keys.raw), ("accel", keys.accel), ("gyro", keys.gyro))}
+        if args.watch:
+            def on_heading(key, payload, encoding, attachment):
+                try:
+                    watch.on_heading(wire.decode_heading_payload(payload, encoding))
+                except wire.WireError:
+                    watch.bad += 1
+            link.subscribe(key_for(keys.heading, vehicles[0]), on_heading)
+        first = pubs[vehicles[0]]["mag"]
+        if not first.wait_matching(args.wait_s):
+            out.write(f"simulate: no subscriber on {first.key} after {args.wait_s:g} s "
+                      "(is `magsphere run` up?)\n")
+            return 3
+        period = 0.0 if args.speed <= 0 else 1.0 / (drive.rec.rate_hz * args.speed)
+        t_start = time.monotonic()
+        every = max(1, int(round(drive.rec.rate_hz * 5)))  # a line per 5 s of drive
+        if args.watch:
+            out.write(f"{'samples':>7} {'t_s':>7} {'state':>10} {'err_rms_deg':>11} "
+                      f"{'offset_deg':>10} {'err_after_offset':>16}\n")
+        n = len(drive.rec)
+        try:
+            for i in range(n):
+                m, a, g = samples_at(drive, i)
+                for v in vehicles:
+                    p = pubs[v]
+                    p["accel"].put(wire.encode_payload(a, enc)[0])
+                    if args.gyro:
+                        p["gyro"].put(wire.encode_payload(g, enc)[0])
+                    p["mag"].put(wire.encode_payload(m, enc)[0])
+                if period:
+                    delay = t_start + (i + 1) * period - time.monotonic()
+                    if delay > 0:
+                        time.sleep(delay)
+                if args.watch and (i + 1) % every == 0:
+                    _line(out, watch, i + 1, drive)
+        except KeyboardInterrupt:
+            out.write("simulate: interrupted\n")
+            return 130
+        time.sleep(0.5)  # let the last headings arrive
+        if args.watch:
+            return _final(out, watch, n, drive)
+    out.write(f"simulate: published {n} samples x {len(vehicles)} vehicle(s)\n")
+    return 0
+
+
+def _line(out, watch: HeadingWatch, upto: int, drive: Drive) -> None:
+    state, rms, off, rest = watch.summary(upto, int(drive.rec.rate_hz * 5))
+    t = float(drive.rec.t_s[upto - 1])
+    def fmt(x):
+        return ("-" if not math.isfinite(x) else f"{x:.2f}")
+    out.write(f"{upto:7d} {t:7.1f} {state:>10} {fmt(rms):>11} {fmt(off):>10} "
+              f"{fmt(rest):>16}\n")
+    out.flush()
+
+
+def _final(out, watch: HeadingWatch, n: int, drive: Drive) -> int:
+    window = min(n, int(drive.rec.rate_hz * 20))
+    state, rms, off, rest = watch.summary(n, window)
+    out.write(f"headings received {watch.received} of {n}; last {window} samples: heading "
+              f"error RMS {rms:.2f} deg, constant offset {off:.2f} deg, RMS after removing it "
+              f"{rest:.2f} deg (state {state})\n")
+    out.write("(a constant rotation of the sensor is not observable from magnetometer data; "
+              "see docs/design.md)\n")
+    return 0 if state == "accepted" and math.isfinite(rest) else 3
+
+
+def _write_can_log(args: argparse.Namespace, drive: Drive, out=sys.stdout) -> int:
+    import can
+
+    from transport.can_io import CanCodec, CanSettings
+
+    codec = CanCodec.from_settings(CanSettings(interface="virtual", channel="sim"))
+    t0 = 1_700_000_000.0
+    with can.Logger(args.can_log) as logger:
+        for i in range(len(drive.rec)):
+            m, a, g = samples_at(drive, i, t0)
+            for s in ((a, g, m) if args.gyro else (a, m)):
+                msg = codec.encode_sample(s)
+                msg.timestamp = s.t_s
+                logger.on_message_received(msg)
+    out.write(f"simulate: wrote {len(drive.rec)} samples to {args.can_log}\n")
+    return 0
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "simulate", help="a simulated vehicle publishing raw frames",
+        description=__doc__.split("\n\n")[1].replace("\n", " "),
+    )
+    p.add_argument("--vehicle", default="demo", metavar="ID")
+    p.add_argument("--vehicles", type=int, default=1, metavar="N",
+                   help="simulate a fleet of N vehicles ID-0000..: the same drive each")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help="Zenoh endpoint of the service (default tcp/127.0.0.1:7447)")
+    p.add_argument("--listen", action="append", metavar="ENDPOINT")
+    p.add_argument("--scenario", choices=SCENARIOS, default="figure8+level")
+    p.add_argument("--samples", type=int, default=4500, metavar="N")
+    p.add_argument("--rate-hz", type=float, default=50.0)
+    p.add_argument("--speed", type=float, default=1.0,
+                   help="times real time (0 = as fast as possible)")
+    p.add_argument("--encoding", choices=("json", "binary"), default="json")
+    p.add_argument("--gyro", action="store_true", help="also publish gyro frames")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--noise", type=float, default=0.005, help="noise, fraction of the field")
+    p.add_argument("--watch", action="store_true",
+                   help="subscribe to the heading and print its error against the truth")
+    p.add_argument("--wait-s", type=float, default=10.0,
+                   help="how long to wait for the service to subscribe")
+    p.add_argument("--can-log", metavar="FILE",
+                   help="write DBC-encoded CAN frames to this log instead of publishing")
+    p.set_defaults(handler=main)
+
+
+def main(args: argparse.Namespace) -> int:
+    if args.samples < 1 or args.vehicles < 1:
+        sys.stderr.write("magsphere simulate: --samples and --vehicles must be >= 1\n")
+        return 2
+    drive = make_drive(args.scenario, args.samples, args.seed, args.rate_hz, args.noise)
+    if args.can_log:
+        return _write_can_log(args, drive)
+    return _publish_zenoh(args, drive)

@@ -1,0 +1,136 @@
+"""The service over Zenoh: subscriptions in, publishers, queryable and liveliness out."""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+
+from magsphere.service import Frame, Service
+from magsphere.service_config import ServiceConfig
+from online.types import Calibration, HeadingOutput
+from transport import wire
+from transport.zenoh_io import ZenohLink, ZenohSettings, key_for, vehicle_from_key
+
+log = logging.getLogger(__name__)
+
+
+def zenoh_settings(cfg: ServiceConfig) -> ZenohSettings:
+    z = cfg.zenoh
+    return ZenohSettings(
+        mode=z.mode,
+        listen=tuple(z.listen) if z.mode == "peer" else (),
+        connect=tuple(z.connect),
+        config_file=z.config_file or None,
+        connect_timeout_ms=z.connect_timeout_ms if z.mode == "client" else None,
+    )
+
+
+def compensated_json(out: HeadingOutput) -> bytes:
+    """Compensated-field payload: {"t", "seq", "field": [cx, cy, cz] | null, "units", "state"}."""
+    return json.dumps({"t": out.t_s, "seq": out.seq, "field": None if out.field is None
+                       else list(out.field), "units": out.units, "state": out.state},
+                      allow_nan=False).encode()
+
+
+class ZenohFrontend:
+    """Feeds a :class:`Service` from Zenoh and publishes its outputs (a Sink)."""
+
+    def __init__(self, service: Service, cfg: ServiceConfig) -> None:
+        self.service = service
+        self.cfg = cfg
+        self.link = ZenohLink(zenoh_settings(cfg))
+        self.keys = cfg.zenoh.keys
+        self.fleet = cfg.service.vehicle == "*"
+        self._pubs: dict[tuple[str, str], object] = {}
+        self._tokens: dict[str, object] = {}
+        self._records: dict[str, bytes] = {}
+        self._lock = threading.Lock()
+        self._subs: list = []
+        self._queryable = None
+        self.encoding = cfg.service.encoding
+
+    # ------------------------------------------------------------------ start
+    def start(self) -> None:
+        self.link.open()
+        vid = "*" if self.fleet else self.cfg.service.vehicle
+        streams = [("mag", self.keys.raw)]
+        if self.cfg.zenoh.accel:
+            streams.append(("accel", self.keys.accel))
+        if self.cfg.service.gyro_fusion:
+            streams.append(("gyro", self.keys.gyro))
+        for kind, template in streams:
+            self._subs.append(self.link.subscribe(key_for(template, vid),
+                                                  self._on_frame(kind, template)))
+        self._queryable = self.link.queryable(key_for(self.keys.calibration, vid), self._on_query)
+        if not self.fleet:
+            self._alive(self.cfg.service.vehicle)
+        log.info("zenoh %s session open: listen %s connect %s, subscribed %s",
+                 self.cfg.zenoh.mode, list(self.cfg.zenoh.listen), list(self.cfg.zenoh.connect),
+                 [key_for(t, vid) for _, t in streams])
+
+    def _on_frame(self, kind: str, template: str):
+        submit, drop = self.service.submit, self.service.drop
+        fleet, vehicle = self.fleet, self.cfg.service.vehicle
+
+        def callback(key: str, payload: bytes, encoding: str | None, attachment) -> None:
+            vid = vehicle_from_key(key, template) if fleet else vehicle
+            if vid is None:
+                drop("bad_key", key)
+                return
+            submit(Frame(kind, vid, payload, encoding, time.monotonic_ns()))
+
+        return callback
+
+    def _on_query(self, query_key: str, params: dict[str, str]):
+        vid = vehicle_from_key(query_key, self.keys.calibration) if self.fleet else (
+            self.cfg.service.vehicle)
+        with self._lock:
+            rec = self._records.get(vid) if vid is not None else None
+        if rec is None:
+            return None
+        return rec, wire.ENCODING_JSON
+
+    def _alive(self, vehicle: str) -> None:
+        if vehicle not in self._tokens:
+            self._tokens[vehicle] = self.link.declare_liveliness(key_for(self.keys.alive, vehicle))
+
+    def _pub(self, vehicle: str, stream: str, template: str, encoding: str):
+        k = (vehicle, stream)
+        pub = self._pubs.get(k)
+        if pub is None:
+            pub = self.link.publisher(key_for(template, vehicle), encoding)
+            self._pubs[k] = pub
+            if self.fleet:
+                self._alive(vehicle)
+        return pub
+
+    # ------------------------------------------------------------------ sink
+    def heading(self, vehicle: str, out: HeadingOutput) -> None:
+        payload, enc = wire.encode_payload(out, self.encoding)
+        self._pub(vehicle, "heading", self.keys.heading, enc).put(payload)
+        if self.encoding == "json":
+            self._pub(vehicle, "compensated", self.keys.compensated, enc).put(
+                compensated_json(out))
+        else:
+            self._pub(vehicle, "compensated", self.keys.compensated, enc).put(payload)
+
+    def calibration(self, vehicle: str, cal: Calibration) -> None:
+        payload = wire.calibration_to_json(cal)
+        with self._lock:
+            self._records[vehicle] = payload
+        self._pub(vehicle, "calibration", self.keys.calibration, wire.ENCODING_JSON).put(payload)
+
+    def status(self, vehicle: str, status: dict) -> None:
+        self._pub(vehicle, "status", self.keys.status, wire.ENCODING_JSON).put(
+            wire.status_to_json(status))
+
+    # ------------------------------------------------------------------ stop
+    def close(self) -> None:
+        for tok in self._tokens.values():
+            try:
+                tok.undeclare()
+            except Exception:  # noqa: BLE001 - closing anyway
+                pass
+        self.link.close()

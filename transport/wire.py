@@ -1,0 +1,822 @@
+"""Payload formats of the service: binary frames and JSON (CONVENTIONS.md "Service contract").
+
+Every payload the service reads or writes goes through this module. It has two
+forms for each sample kind:
+
+- a compact little-endian **binary frame**, versioned: a 4-byte header (magic
+  ``b"MS"``, version, kind) followed by a fixed-size body. Zenoh carries it with
+  the encoding ``zenoh/bytes;<schema>`` (see :func:`binary_encoding`);
+- the **JSON** objects fixed by CONVENTIONS.md (encoding ``application/json``).
+
+Decoders are the trust boundary: whatever the bytes, they either return a valid
+:mod:`online.types` value or raise :class:`WireError` (a ValueError) whose message
+says what is wrong. Sizes are bounded before anything is parsed, nothing is
+evaluated or unpickled, NaN and infinity are refused wherever a value is used.
+Encoders validate too, so a value that could not be decoded is never sent.
+
+The byte layouts, JSON forms and rules are documented in ``docs/wire.md``.
+"""
+
+from __future__ import annotations
+
+import enum
+import json
+import math
+import numbers
+import operator
+import struct
+from typing import Any
+
+from online.record import FORMAT as CALIBRATION_FORMAT
+from online.record import from_record, to_record
+from online.types import (
+    AccelSample,
+    Calibration,
+    GyroSample,
+    HeadingOutput,
+    InvalidSample,
+    MagSample,
+)
+
+__all__ = [
+    "CALIBRATION_FORMAT", "ENCODING_BINARY", "ENCODING_JSON", "FLAG_FIELD_VALID",
+    "FLAG_HEADING_VALID", "FLAG_LEVEL_ASSUMED", "FLAG_TRUE_HEADING_VALID",
+    "FLAG_UNCERTAINTY_VALID", "FRAME_SIZES", "STATE_CODES", "UNITS_CODES", "UNITS_OTHER",
+    "KIND_ACCEL",
+    "KIND_GYRO", "KIND_HEADING", "KIND_MAG", "MAGIC", "MAX_PAYLOAD", "SCHEMA_ACCEL",
+    "SCHEMA_GYRO", "SCHEMA_HEADING", "SCHEMA_MAG", "SUPPORTED_VERSIONS", "WIRE_VERSION",
+    "WireError", "accel_from_json", "accel_to_json", "binary_encoding", "calibration_from_json",
+    "calibration_to_json", "decode_accel", "decode_accel_payload", "decode_any", "decode_gyro",
+    "decode_gyro_payload", "decode_heading", "decode_heading_payload", "decode_mag",
+    "decode_mag_payload", "decode_payload", "encode_accel", "encode_gyro", "encode_heading",
+    "encode_mag", "encode_payload", "gyro_from_json", "gyro_to_json", "heading_from_json",
+    "heading_to_json", "mag_from_json", "mag_to_json", "status_from_json", "status_to_json",
+]
+
+
+class WireError(ValueError):
+    """A payload that cannot be decoded (or a value that cannot be encoded)."""
+
+
+# ---------------------------------------------------------------------------
+# constants
+
+WIRE_VERSION = 1
+SUPPORTED_VERSIONS: tuple[int, ...] = (1,)
+MAGIC = b"MS"
+MAX_PAYLOAD = 64 * 1024  # bytes; larger payloads are refused before parsing
+
+KIND_MAG = 1
+KIND_ACCEL = 2
+KIND_GYRO = 3
+KIND_HEADING = 4
+_KIND_NAMES = {KIND_MAG: "mag", KIND_ACCEL: "accel", KIND_GYRO: "gyro", KIND_HEADING: "heading"}
+_KIND_BY_NAME = {v: k for k, v in _KIND_NAMES.items()}
+
+ENCODING_JSON = "application/json"
+ENCODING_BINARY = "zenoh/bytes"
+SCHEMA_MAG = "magsphere.mag/1"
+SCHEMA_ACCEL = "magsphere.accel/1"
+SCHEMA_GYRO = "magsphere.gyro/1"
+SCHEMA_HEADING = "magsphere.heading/1"
+_SCHEMAS = {
+    KIND_MAG: SCHEMA_MAG, KIND_ACCEL: SCHEMA_ACCEL, KIND_GYRO: SCHEMA_GYRO,
+    KIND_HEADING: SCHEMA_HEADING,
+}
+_JSON_PREFIXES = ("application/json", "text/json")
+_BINARY_PREFIXES = ("zenoh/bytes", "application/octet-stream")
+
+# heading frame flags
+FLAG_HEADING_VALID = 0x01
+FLAG_TRUE_HEADING_VALID = 0x02
+FLAG_FIELD_VALID = 0x04
+FLAG_LEVEL_ASSUMED = 0x08
+FLAG_UNCERTAINTY_VALID = 0x10
+_FLAGS_RESERVED = 0xE0
+
+STATE_CODES = {"collecting": 0, "converging": 1, "accepted": 2, "rejected": 3}
+_STATE_NAMES = {v: k for k, v in STATE_CODES.items()}
+UNITS_CODES = {"raw": 0, "uT": 1, "nT": 2, "G": 3, "mG": 4}
+UNITS_OTHER = 255
+_UNITS_ALIASES = {"\u00b5T": 1, "\u03bcT": 1}  # micro sign and Greek mu: written as "uT"
+_UNITS_NAMES = {**{v: k for k, v in UNITS_CODES.items()}, UNITS_OTHER: "other"}
+
+_UINT32_MAX = 0xFFFFFFFF
+_UINT16_MAX = 0xFFFF
+
+_HEADER = struct.Struct("<2sBB")  # magic, version, kind
+_VEC_BODY = struct.Struct("<dIHfff")  # t_s, seq, sensor_id, x, y, z
+_HEADING_BODY = struct.Struct("<dIBBffffffB")  # t_s, seq, flags, state, h, th, u, cx, cy, cz, units
+_F32 = struct.Struct("<f")
+
+FRAME_SIZES = {
+    KIND_MAG: _HEADER.size + _VEC_BODY.size,
+    KIND_ACCEL: _HEADER.size + _VEC_BODY.size,
+    KIND_GYRO: _HEADER.size + _VEC_BODY.size,
+    KIND_HEADING: _HEADER.size + _HEADING_BODY.size,
+}
+
+# sample kinds with a 3-vector: class, attribute (= JSON key), unit word for messages
+_VEC_KINDS: dict[int, tuple[type, str]] = {
+    KIND_MAG: (MagSample, "field"),
+    KIND_ACCEL: (AccelSample, "accel"),
+    KIND_GYRO: (GyroSample, "gyro"),
+}
+_AXES = "xyz"
+
+
+# ---------------------------------------------------------------------------
+# small helpers
+
+
+def _short(value: Any, limit: int = 60) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _json_type(value: Any) -> str:
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return f"boolean {'true' if value else 'false'}"
+    if isinstance(value, (int, float)):
+        return "number"
+    if isinstance(value, str):
+        return "string"
+    if isinstance(value, list):
+        return "array"
+    if isinstance(value, dict):
+        return "object"
+    return type(value).__name__
+
+
+def _payload_bytes(data: Any, ctx: str) -> bytes:
+    """Bytes of a binary payload, size-checked before anything is copied or parsed."""
+    if isinstance(data, memoryview):
+        if data.nbytes > MAX_PAYLOAD:
+            raise WireError(f"{ctx}: payload too large: {data.nbytes} bytes > {MAX_PAYLOAD}")
+        return data.tobytes()
+    if isinstance(data, (bytes, bytearray)):
+        if len(data) > MAX_PAYLOAD:
+            raise WireError(f"{ctx}: payload too large: {len(data)} bytes > {MAX_PAYLOAD}")
+        return bytes(data)
+    raise WireError(f"{ctx}: payload must be bytes, got {type(data).__name__}")
+
+
+def _kind_code(kind: Any) -> int:
+    if isinstance(kind, str) and kind in _KIND_BY_NAME:
+        return _KIND_BY_NAME[kind]
+    if isinstance(kind, int) and not isinstance(kind, bool) and kind in _KIND_NAMES:
+        return kind
+    raise WireError(
+        f"unknown payload kind {_short(kind)} (known: {', '.join(_KIND_BY_NAME)})"
+    )
+
+
+def binary_encoding(kind: int | str) -> str:
+    """Zenoh encoding string of a binary frame, e.g. ``zenoh/bytes;magsphere.mag/1``."""
+    return f"{ENCODING_BINARY};{_SCHEMAS[_kind_code(kind)]}"
+
+
+# --- encoder-side value checks (values come from our own dataclasses) ---
+
+
+def _enc_float(value: Any, ctx: str, name: str) -> float:
+    if isinstance(value, (bool, str, bytes)) or value is None:
+        raise WireError(f"{ctx}: {name} must be a number, got {_short(value)}")
+    try:
+        f = float(value)
+    except (TypeError, ValueError, OverflowError):
+        raise WireError(f"{ctx}: {name} must be a number, got {_short(value)}") from None
+    if not math.isfinite(f):
+        raise WireError(f"{ctx}: {name} is not finite ({f!r})")
+    return f
+
+
+def _enc_f32(value: Any, ctx: str, name: str) -> float:
+    f = _enc_float(value, ctx, name)
+    try:
+        _F32.pack(f)
+    except (OverflowError, struct.error):
+        raise WireError(f"{ctx}: {name} = {f!r} is out of float32 range") from None
+    return f
+
+
+def _enc_uint(value: Any, ctx: str, name: str, limit: int) -> int:
+    if isinstance(value, bool):
+        raise WireError(f"{ctx}: {name} must be an integer, got {value!r}")
+    try:
+        n = operator.index(value)
+    except TypeError:
+        raise WireError(f"{ctx}: {name} must be an integer, got {_short(value)}") from None
+    if not 0 <= n <= limit:
+        raise WireError(f"{ctx}: {name} must be in 0..{limit}, got {n}")
+    return n
+
+
+def _enc_state(value: Any, ctx: str) -> str:
+    if isinstance(value, enum.Enum):
+        value = value.value
+    if not isinstance(value, str) or value not in STATE_CODES:
+        raise WireError(
+            f"{ctx}: state must be one of {', '.join(STATE_CODES)}, got {_short(value)}"
+        )
+    return str.__str__(value)
+
+
+def _enc_units(value: Any, ctx: str) -> str:
+    if isinstance(value, enum.Enum):
+        value = value.value
+    if not isinstance(value, str) or not value:
+        raise WireError(f"{ctx}: units must be a non-empty string, got {_short(value)}")
+    return str.__str__(value)
+
+
+def _enc_vec(value: Any, ctx: str, name: str, f32: bool) -> tuple[float, float, float]:
+    try:
+        items = list(value)
+    except TypeError:
+        raise WireError(f"{ctx}: {name} must be 3 numbers, got {_short(value)}") from None
+    if len(items) != 3:
+        raise WireError(f"{ctx}: {name} must be 3 numbers, got {len(items)}")
+    check = _enc_f32 if f32 else _enc_float
+    x, y, z = (check(v, ctx, f"{name}[{i}]") for i, v in enumerate(items))
+    return (x, y, z)
+
+
+def _enc_opt(value: Any, ctx: str, name: str, f32: bool) -> float | None:
+    if value is None:
+        return None
+    return (_enc_f32 if f32 else _enc_float)(value, ctx, name)
+
+
+def _check_type(obj: Any, cls: type, ctx: str) -> None:
+    if not isinstance(obj, cls):
+        raise WireError(f"{ctx}: expected {cls.__name__}, got {type(obj).__name__}")
+
+
+# ---------------------------------------------------------------------------
+# binary frames
+
+
+def _frame(data: Any, kind: int | None) -> tuple[bytes, int]:
+    """Check size, magic, version, kind and exact length; return (bytes, kind)."""
+    ctx = f"{_KIND_NAMES[kind]} frame" if kind is not None else "frame"
+    b = _payload_bytes(data, ctx)
+    if len(b) < _HEADER.size:
+        raise WireError(f"{ctx}: too short: {len(b)} bytes, the header alone is {_HEADER.size}")
+    magic, version, got = _HEADER.unpack_from(b)
+    if magic != MAGIC:
+        raise WireError(f"{ctx}: bad magic {magic!r}, expected {MAGIC!r}")
+    if version not in SUPPORTED_VERSIONS:
+        supported = ", ".join(str(v) for v in SUPPORTED_VERSIONS)
+        raise WireError(
+            f"{ctx}: unsupported wire version {version} (supported versions: {supported})"
+        )
+    if got not in _KIND_NAMES:
+        known = ", ".join(f"{k} {n}" for k, n in _KIND_NAMES.items())
+        raise WireError(f"{ctx}: unknown frame kind {got} (known: {known})")
+    if kind is not None and got != kind:
+        raise WireError(
+            f"{ctx}: wrong kind: expected {kind} ({_KIND_NAMES[kind]}), "
+            f"got {got} ({_KIND_NAMES[got]})"
+        )
+    size = FRAME_SIZES[got]
+    if len(b) != size:
+        raise WireError(
+            f"{_KIND_NAMES[got]} frame: wrong size: must be exactly {size} bytes, got {len(b)}"
+        )
+    return b, got
+
+
+def _dec_finite(value: float, ctx: str, name: str) -> float:
+    if not math.isfinite(value):
+        raise WireError(f"{ctx}: {name} is not finite ({value!r})")
+    return value
+
+
+def _encode_vec(kind: int, sample: Any) -> bytes:
+    cls, attr = _VEC_KINDS[kind]
+    ctx = f"encode_{_KIND_NAMES[kind]}"
+    _check_type(sample, cls, ctx)
+    t = _enc_float(sample.t_s, ctx, "t_s")
+    seq = _enc_uint(sample.seq, ctx, "seq", _UINT32_MAX)
+    sid = _enc_uint(sample.sensor_id, ctx, "sensor_id", _UINT16_MAX)
+    x, y, z = _enc_vec(getattr(sample, attr), ctx, attr, f32=True)
+    return _HEADER.pack(MAGIC, WIRE_VERSION, kind) + _VEC_BODY.pack(t, seq, sid, x, y, z)
+
+
+def _decode_vec(kind: int, b: bytes) -> Any:
+    cls, attr = _VEC_KINDS[kind]
+    ctx = f"{_KIND_NAMES[kind]} frame"
+    t, seq, sid, x, y, z = _VEC_BODY.unpack_from(b, _HEADER.size)
+    _dec_finite(t, ctx, "t_s")
+    for axis, v in zip(_AXES, (x, y, z), strict=True):
+        _dec_finite(v, ctx, f"{attr}.{axis}")
+    try:
+        return cls(t, seq, (x, y, z), sid)
+    except InvalidSample as exc:  # not reachable after the checks above; kept as a guard
+        raise WireError(f"{ctx}: {exc}") from None
+
+
+def encode_mag(sample: MagSample) -> bytes:
+    """Binary frame (30 bytes) of a raw magnetometer sample."""
+    return _encode_vec(KIND_MAG, sample)
+
+
+def encode_accel(sample: AccelSample) -> bytes:
+    """Binary frame (30 bytes) of an accelerometer sample (m/s^2)."""
+    return _encode_vec(KIND_ACCEL, sample)
+
+
+def encode_gyro(sample: GyroSample) -> bytes:
+    """Binary frame (30 bytes) of a gyroscope sample (rad/s)."""
+    return _encode_vec(KIND_GYRO, sample)
+
+
+def decode_mag(data: bytes) -> MagSample:
+    """MagSample from a binary frame; WireError if it is not a valid mag frame."""
+    return _decode_vec(KIND_MAG, _frame(data, KIND_MAG)[0])
+
+
+def decode_accel(data: bytes) -> AccelSample:
+    """AccelSample from a binary frame; WireError if it is not a valid accel frame."""
+    return _decode_vec(KIND_ACCEL, _frame(data, KIND_ACCEL)[0])
+
+
+def decode_gyro(data: bytes) -> GyroSample:
+    """GyroSample from a binary frame; WireError if it is not a valid gyro frame."""
+    return _decode_vec(KIND_GYRO, _frame(data, KIND_GYRO)[0])
+
+
+def _units_code(units: str) -> int:
+    if units in UNITS_CODES:
+        return UNITS_CODES[units]
+    return _UNITS_ALIASES.get(units, UNITS_OTHER)
+
+
+def encode_heading(out: HeadingOutput) -> bytes:
+    """Binary frame (43 bytes) of a heading output. Absent values are written as NaN
+    with their valid flag clear; units other than raw/uT/nT/G/mG become code 255."""
+    ctx = "encode_heading"
+    _check_type(out, HeadingOutput, ctx)
+    t = _enc_float(out.t_s, ctx, "t_s")
+    seq = _enc_uint(out.seq, ctx, "seq", _UINT32_MAX)
+    state = _enc_state(out.state, ctx)
+    units = _enc_units(out.units, ctx)
+    heading = _enc_opt(out.heading_deg, ctx, "heading_deg", f32=True)
+    true_heading = _enc_opt(out.true_heading_deg, ctx, "true_heading_deg", f32=True)
+    unc = _enc_opt(out.uncertainty_deg, ctx, "uncertainty_deg", f32=True)
+    fld = None if out.field is None else _enc_vec(out.field, ctx, "field", f32=True)
+    flags = 0
+    if heading is not None:
+        flags |= FLAG_HEADING_VALID
+    if true_heading is not None:
+        flags |= FLAG_TRUE_HEADING_VALID
+    if fld is not None:
+        flags |= FLAG_FIELD_VALID
+    if bool(out.level_assumed):
+        flags |= FLAG_LEVEL_ASSUMED
+    if unc is not None:
+        flags |= FLAG_UNCERTAINTY_VALID
+    nan = math.nan
+    cx, cy, cz = fld if fld is not None else (nan, nan, nan)
+    body = _HEADING_BODY.pack(
+        t, seq, flags, STATE_CODES[state],
+        nan if heading is None else heading,
+        nan if true_heading is None else true_heading,
+        nan if unc is None else unc,
+        cx, cy, cz, _units_code(units),
+    )
+    return _HEADER.pack(MAGIC, WIRE_VERSION, KIND_HEADING) + body
+
+
+def _decode_heading_body(b: bytes) -> HeadingOutput:
+    ctx = "heading frame"
+    t, seq, flags, state, h, th, unc, cx, cy, cz, units = _HEADING_BODY.unpack_from(
+        b, _HEADER.size
+    )
+    if flags & _FLAGS_RESERVED:
+        raise WireError(f"{ctx}: reserved flag bits set (flags = 0x{flags:02x})")
+    if state not in _STATE_NAMES:
+        raise WireError(f"{ctx}: unknown state code {state} (known: 0..3)")
+    if units not in _UNITS_NAMES:
+        raise WireError(f"{ctx}: unknown units code {units} (known: 0..4, 255)")
+    _dec_finite(t, ctx, "t_s")
+    heading = _dec_finite(h, ctx, "heading_deg") if flags & FLAG_HEADING_VALID else None
+    true_heading = (
+        _dec_finite(th, ctx, "true_heading_deg") if flags & FLAG_TRUE_HEADING_VALID else None
+    )
+    uncertainty = (
+        _dec_finite(unc, ctx, "uncertainty_deg") if flags & FLAG_UNCERTAINTY_VALID else None
+    )
+    fld = None
+    if flags & FLAG_FIELD_VALID:
+        for axis, v in zip(_AXES, (cx, cy, cz), strict=True):
+            _dec_finite(v, ctx, f"field.{axis}")
+        fld = (cx, cy, cz)
+    return HeadingOutput(
+        t_s=t, seq=seq, heading_deg=heading, true_heading_deg=true_heading,
+        uncertainty_deg=uncertainty, state=_STATE_NAMES[state], field=fld,
+        units=_UNITS_NAMES[units], level_assumed=bool(flags & FLAG_LEVEL_ASSUMED),
+    )
+
+
+def decode_heading(data: bytes) -> HeadingOutput:
+    """HeadingOutput from a binary frame; WireError if it is not a valid heading frame."""
+    return _decode_heading_body(_frame(data, KIND_HEADING)[0])
+
+
+def decode_any(data: bytes) -> MagSample | AccelSample | GyroSample | HeadingOutput:
+    """Decode a binary frame of any kind, dispatching on its header."""
+    b, kind = _frame(data, None)
+    if kind == KIND_HEADING:
+        return _decode_heading_body(b)
+    return _decode_vec(kind, b)
+
+
+# ---------------------------------------------------------------------------
+# JSON
+
+
+def _reject_constant(name: str) -> Any:
+    raise WireError(f"non-finite number {name} is not allowed")
+
+
+def _parse_float(text: str) -> float:
+    f = float(text)
+    if not math.isfinite(f):
+        raise WireError(f"number {text[:40]} is out of range")
+    return f
+
+
+def _no_duplicates(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in out:
+            raise WireError(f"duplicate key {_short(key)}")
+        out[key] = value
+    return out
+
+
+def _parse_json(data: Any, ctx: str) -> Any:
+    """Parse JSON text strictly: size bound, UTF-8, no NaN/Infinity, no duplicate keys."""
+    if isinstance(data, str):
+        if len(data) > MAX_PAYLOAD:
+            raise WireError(f"{ctx}: payload too large: {len(data)} characters > {MAX_PAYLOAD}")
+        text = data
+    else:
+        raw = _payload_bytes(data, ctx)
+        try:
+            text = raw.decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise WireError(f"{ctx}: not valid UTF-8: {exc}") from None
+    try:
+        return json.loads(
+            text, parse_constant=_reject_constant, parse_float=_parse_float,
+            object_pairs_hook=_no_duplicates,
+        )
+    except WireError as exc:
+        raise WireError(f"{ctx}: {exc}") from None
+    except json.JSONDecodeError as exc:
+        raise WireError(f"{ctx}: invalid JSON: {exc}") from None
+    except (ValueError, RecursionError) as exc:  # e.g. an integer of more than 4300 digits
+        raise WireError(f"{ctx}: invalid JSON: {exc}") from None
+
+
+def _json_object(data: Any, ctx: str) -> dict[str, Any]:
+    obj = _parse_json(data, ctx)
+    if not isinstance(obj, dict):
+        raise WireError(f"{ctx}: expected a JSON object, got {_json_type(obj)}")
+    return obj
+
+
+def _key(obj: dict[str, Any], key: str, ctx: str) -> Any:
+    if key not in obj:
+        raise WireError(f"{ctx}: missing key {key!r}")
+    return obj[key]
+
+
+def _json_number(value: Any, ctx: str, name: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise WireError(f"{ctx}: {name} must be a number, got {_json_type(value)}")
+    try:
+        f = float(value)
+    except OverflowError:
+        raise WireError(f"{ctx}: {name} is out of range") from None
+    if not math.isfinite(f):
+        raise WireError(f"{ctx}: {name} is not finite ({f!r})")
+    return f
+
+
+def _json_opt_number(value: Any, ctx: str, name: str) -> float | None:
+    return None if value is None else _json_number(value, ctx, name)
+
+
+def _json_uint(value: Any, ctx: str, name: str, limit: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise WireError(
+            f"{ctx}: {name} must be a non-negative integer, got {_json_type(value)} "
+            f"{_short(value)}"
+        )
+    if not 0 <= value <= limit:
+        raise WireError(f"{ctx}: {name} must be in 0..{limit}, got {_short(value)}")
+    return value
+
+
+def _json_vec(value: Any, ctx: str, name: str) -> tuple[float, float, float]:
+    if not isinstance(value, list):
+        raise WireError(f"{ctx}: {name} must be an array of 3 numbers, got {_json_type(value)}")
+    if len(value) != 3:
+        raise WireError(
+            f"{ctx}: {name} must be an array of 3 numbers, got {len(value)} elements"
+        )
+    x, y, z = (_json_number(v, ctx, f"{name}[{i}]") for i, v in enumerate(value))
+    return (x, y, z)
+
+
+def _dumps(obj: Any, indent: int | None = None) -> bytes:
+    try:
+        text = json.dumps(
+            obj, allow_nan=False, indent=indent,
+            separators=None if indent is not None else (",", ":"),
+        )
+    except (TypeError, ValueError, RecursionError) as exc:
+        raise WireError(f"cannot write JSON: {exc}") from None
+    return text.encode("utf-8")
+
+
+def _vec_to_json(kind: int, sample: Any) -> bytes:
+    cls, attr = _VEC_KINDS[kind]
+    ctx = f"{_KIND_NAMES[kind]}_to_json"
+    _check_type(sample, cls, ctx)
+    obj: dict[str, Any] = {
+        "t": _enc_float(sample.t_s, ctx, "t_s"),
+        "seq": _enc_uint(sample.seq, ctx, "seq", _UINT32_MAX),
+        attr: list(_enc_vec(getattr(sample, attr), ctx, attr, f32=False)),
+    }
+    sid = _enc_uint(sample.sensor_id, ctx, "sensor_id", _UINT16_MAX)
+    if sid:
+        obj["sensor_id"] = sid
+    return _dumps(obj)
+
+
+def _vec_from_json(kind: int, data: Any) -> Any:
+    cls, attr = _VEC_KINDS[kind]
+    ctx = f"{_KIND_NAMES[kind]} JSON"
+    obj = _json_object(data, ctx)
+    t = _json_number(_key(obj, "t", ctx), ctx, "t")
+    seq = _json_uint(_key(obj, "seq", ctx), ctx, "seq", _UINT32_MAX)
+    vec = _json_vec(_key(obj, attr, ctx), ctx, attr)
+    sid = _json_uint(obj.get("sensor_id", 0), ctx, "sensor_id", _UINT16_MAX)
+    try:
+        return cls(t, seq, vec, sid)
+    except InvalidSample as exc:  # not reachable after the checks above; kept as a guard
+        raise WireError(f"{ctx}: {exc}") from None
+
+
+def mag_to_json(sample: MagSample) -> bytes:
+    """``{"t": .., "seq": .., "field": [x, y, z]}`` (+ "sensor_id" when not 0), UTF-8."""
+    return _vec_to_json(KIND_MAG, sample)
+
+
+def accel_to_json(sample: AccelSample) -> bytes:
+    """``{"t": .., "seq": .., "accel": [ax, ay, az]}`` (+ "sensor_id" when not 0), UTF-8."""
+    return _vec_to_json(KIND_ACCEL, sample)
+
+
+def gyro_to_json(sample: GyroSample) -> bytes:
+    """``{"t": .., "seq": .., "gyro": [gx, gy, gz]}`` (+ "sensor_id" when not 0), UTF-8."""
+    return _vec_to_json(KIND_GYRO, sample)
+
+
+def mag_from_json(data: bytes | str) -> MagSample:
+    """MagSample from the raw JSON form; WireError if it is not valid."""
+    return _vec_from_json(KIND_MAG, data)
+
+
+def accel_from_json(data: bytes | str) -> AccelSample:
+    """AccelSample from the accel JSON form; WireError if it is not valid."""
+    return _vec_from_json(KIND_ACCEL, data)
+
+
+def gyro_from_json(data: bytes | str) -> GyroSample:
+    """GyroSample from the gyro JSON form; WireError if it is not valid."""
+    return _vec_from_json(KIND_GYRO, data)
+
+
+def heading_to_json(out: HeadingOutput) -> bytes:
+    """The heading JSON form of CONVENTIONS.md, plus the extra key "level_assumed"."""
+    ctx = "heading_to_json"
+    _check_type(out, HeadingOutput, ctx)
+    fld = None if out.field is None else list(_enc_vec(out.field, ctx, "field", f32=False))
+    obj = {
+        "t": _enc_float(out.t_s, ctx, "t_s"),
+        "seq": _enc_uint(out.seq, ctx, "seq", _UINT32_MAX),
+        "heading_deg": _enc_opt(out.heading_deg, ctx, "heading_deg", f32=False),
+        "true_heading_deg": _enc_opt(out.true_heading_deg, ctx, "true_heading_deg", f32=False),
+        "uncertainty_deg": _enc_opt(out.uncertainty_deg, ctx, "uncertainty_deg", f32=False),
+        "state": _enc_state(out.state, ctx),
+        "field": fld,
+        "units": _enc_units(out.units, ctx),
+        "level_assumed": bool(out.level_assumed),
+    }
+    return _dumps(obj)
+
+
+def heading_from_json(data: bytes | str) -> HeadingOutput:
+    """HeadingOutput from the heading JSON form; WireError if it is not valid.
+
+    All keys of the contract must be present (values may be null where allowed);
+    "level_assumed" is optional (default true), other keys are ignored.
+    """
+    ctx = "heading JSON"
+    obj = _json_object(data, ctx)
+    t = _json_number(_key(obj, "t", ctx), ctx, "t")
+    seq = _json_uint(_key(obj, "seq", ctx), ctx, "seq", _UINT32_MAX)
+    heading = _json_opt_number(_key(obj, "heading_deg", ctx), ctx, "heading_deg")
+    true_heading = _json_opt_number(_key(obj, "true_heading_deg", ctx), ctx, "true_heading_deg")
+    unc = _json_opt_number(_key(obj, "uncertainty_deg", ctx), ctx, "uncertainty_deg")
+    state = _key(obj, "state", ctx)
+    if not isinstance(state, str) or state not in STATE_CODES:
+        raise WireError(
+            f"{ctx}: state must be one of {', '.join(STATE_CODES)}, got "
+            f"{_json_type(state)} {_short(state)}"
+        )
+    fld_raw = _key(obj, "field", ctx)
+    fld = None if fld_raw is None else _json_vec(fld_raw, ctx, "field")
+    units = _key(obj, "units", ctx)
+    if not isinstance(units, str) or not units:
+        raise WireError(f"{ctx}: units must be a non-empty string, got {_json_type(units)}")
+    level = obj.get("level_assumed", True)
+    if not isinstance(level, bool):
+        raise WireError(f"{ctx}: level_assumed must be true or false, got {_json_type(level)}")
+    return HeadingOutput(
+        t_s=t, seq=seq, heading_deg=heading, true_heading_deg=true_heading,
+        uncertainty_deg=unc, state=state, field=fld, units=units, level_assumed=level,
+    )
+
+
+# ---------------------------------------------------------------------------
+# either form, chosen by the Zenoh encoding string or by sniffing
+
+_BINARY_DECODERS = {
+    KIND_MAG: decode_mag, KIND_ACCEL: decode_accel, KIND_GYRO: decode_gyro,
+    KIND_HEADING: decode_heading,
+}
+_JSON_DECODERS = {
+    KIND_MAG: mag_from_json, KIND_ACCEL: accel_from_json, KIND_GYRO: gyro_from_json,
+    KIND_HEADING: heading_from_json,
+}
+_BINARY_ENCODERS = {
+    MagSample: (KIND_MAG, encode_mag), AccelSample: (KIND_ACCEL, encode_accel),
+    GyroSample: (KIND_GYRO, encode_gyro), HeadingOutput: (KIND_HEADING, encode_heading),
+}
+_JSON_ENCODERS = {
+    MagSample: mag_to_json, AccelSample: accel_to_json, GyroSample: gyro_to_json,
+    HeadingOutput: heading_to_json,
+}
+
+
+def _form(data: bytes, encoding: Any, ctx: str) -> str:
+    if encoding is not None:
+        enc = (encoding if isinstance(encoding, str) else str(encoding)).strip().lower()
+        if enc.startswith(_JSON_PREFIXES):
+            return "json"
+        if enc.startswith(_BINARY_PREFIXES):
+            return "binary"
+    if data[: len(MAGIC)] == MAGIC:
+        return "binary"
+    if data.lstrip(b" \t\r\n")[:1] == b"{":
+        return "json"
+    raise WireError(
+        f"{ctx}: cannot tell the form of a {len(data)}-byte payload (encoding "
+        f"{_short(encoding)}): it is neither a binary frame (magic {MAGIC!r}) nor a JSON object"
+    )
+
+
+def decode_payload(
+    kind: int | str, data: bytes, encoding: str | None = None
+) -> MagSample | AccelSample | GyroSample | HeadingOutput:
+    """Decode a payload of the given kind ("mag", "accel", "gyro", "heading" or its code).
+
+    JSON when ``encoding`` starts with application/json or text/json, binary when it
+    starts with zenoh/bytes or application/octet-stream; otherwise (None, or another
+    encoding) sniffed: magic b"MS" is binary, a first non-blank "{" is JSON.
+    """
+    k = _kind_code(kind)
+    ctx = f"{_KIND_NAMES[k]} payload"
+    if isinstance(data, str):
+        return _JSON_DECODERS[k](data)
+    b = _payload_bytes(data, ctx)
+    if _form(b, encoding, ctx) == "json":
+        return _JSON_DECODERS[k](b)
+    return _BINARY_DECODERS[k](b)
+
+
+def decode_mag_payload(data: bytes, encoding: str | None = None) -> MagSample:
+    """MagSample from a JSON or binary payload (see :func:`decode_payload`)."""
+    return decode_payload(KIND_MAG, data, encoding)
+
+
+def decode_accel_payload(data: bytes, encoding: str | None = None) -> AccelSample:
+    """AccelSample from a JSON or binary payload (see :func:`decode_payload`)."""
+    return decode_payload(KIND_ACCEL, data, encoding)
+
+
+def decode_gyro_payload(data: bytes, encoding: str | None = None) -> GyroSample:
+    """GyroSample from a JSON or binary payload (see :func:`decode_payload`)."""
+    return decode_payload(KIND_GYRO, data, encoding)
+
+
+def decode_heading_payload(data: bytes, encoding: str | None = None) -> HeadingOutput:
+    """HeadingOutput from a JSON or binary payload (see :func:`decode_payload`)."""
+    return decode_payload(KIND_HEADING, data, encoding)
+
+
+def encode_payload(obj: Any, encoding: str = "json") -> tuple[bytes, str]:
+    """(payload, Zenoh encoding string) of a sample or heading output.
+
+    ``encoding`` is "json" (-> ``application/json``) or "binary" (-> e.g.
+    ``zenoh/bytes;magsphere.mag/1``), as the service's ``--encoding`` flag.
+    """
+    cls = type(obj)
+    if cls not in _JSON_ENCODERS:
+        raise WireError(f"encode_payload: cannot encode {cls.__name__}")
+    if encoding == "json":
+        return _JSON_ENCODERS[cls](obj), ENCODING_JSON
+    if encoding == "binary":
+        kind, enc = _BINARY_ENCODERS[cls]
+        return enc(obj), binary_encoding(kind)
+    raise WireError(f"encode_payload: encoding must be 'json' or 'binary', got {_short(encoding)}")
+
+
+# ---------------------------------------------------------------------------
+# calibration record and status
+
+
+def _json_ready(value: Any, path: str, depth: int = 0) -> Any:
+    """Plain JSON values: non-finite floats -> None, enums -> value, numpy -> Python."""
+    if depth > 64:
+        raise WireError(f"cannot write JSON: {path} is nested too deeply")
+    if value is None or isinstance(value, bool):
+        return value
+    if isinstance(value, str):
+        return str.__str__(value)
+    if isinstance(value, enum.Enum):
+        return _json_ready(value.value, path, depth + 1)
+    if isinstance(value, numbers.Integral):
+        return int(value)
+    if isinstance(value, numbers.Real):
+        f = float(value)
+        return f if math.isfinite(f) else None
+    if isinstance(value, dict):
+        out: dict[str, Any] = {}
+        for k, v in value.items():
+            if isinstance(k, enum.Enum):
+                k = k.value
+            if isinstance(k, bool) or not isinstance(k, (str, int)):
+                raise WireError(f"cannot write JSON: key {_short(k)} of {path} is not a string")
+            out[str(k) if not isinstance(k, str) else str.__str__(k)] = _json_ready(
+                v, f"{path}.{k}", depth + 1
+            )
+        return out
+    if isinstance(value, (list, tuple)):
+        return [_json_ready(v, f"{path}[{i}]", depth + 1) for i, v in enumerate(value)]
+    tolist = getattr(value, "tolist", None)  # numpy arrays and scalars (incl. numpy bool)
+    if callable(tolist):
+        return _json_ready(tolist(), path, depth + 1)
+    raise WireError(f"cannot write JSON: {path} is a {type(value).__name__}")
+
+
+def calibration_to_json(cal: Calibration, indent: int | None = None) -> bytes:
+    """The calibration record (``magsphere.calibration/1``) as UTF-8 JSON.
+
+    Non-finite numbers become null (never NaN/Infinity tokens).
+    """
+    _check_type(cal, Calibration, "calibration_to_json")
+    return _dumps(_json_ready(to_record(cal), "calibration"), indent=indent)
+
+
+def calibration_from_json(data: bytes | str) -> Calibration:
+    """Calibration from a record in JSON; WireError (wrapping CalibrationError) if unusable."""
+    ctx = "calibration JSON"
+    rec = _json_object(data, ctx)
+    try:
+        return from_record(rec)
+    except (ValueError, TypeError, ArithmeticError, KeyError, AttributeError) as exc:
+        # CalibrationError and InvalidSample are ValueErrors; the others guard against
+        # from_record tripping over a value of an unexpected type.
+        raise WireError(f"{ctx}: {exc}") from exc
+
+
+def status_to_json(status: dict) -> bytes:
+    """A status dict (state, counters, rates) as UTF-8 JSON; non-finite numbers -> null."""
+    if not isinstance(status, dict):
+        raise WireError(f"status_to_json: expected dict, got {type(status).__name__}")
+    return _dumps(_json_ready(status, "status"))
+
+
+def status_from_json(data: bytes | str) -> dict[str, Any]:
+    """A status object parsed strictly (size bound, no NaN tokens); no schema is imposed."""
+    return _json_object(data, "status JSON")
