@@ -279,7 +279,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
             if cal is not cal_seen:
                 cal_seen = cal
                 off = cal.offset.tolist()
-                mat = cal.matrix.tolist()
+                mat = cal.body_matrix.tolist()
                 fixed = [_fmt(v) for v in off] + [
                     _fmt(cal.heading_uncertainty_deg), cal.model.value
                 ]

@@ -165,7 +165,7 @@ class VehiclePipeline:
         if cal is None:
             return HeadingOutput(s.t_s, s.seq, None, None, None, state, None, units,
                                  acc is None)
-        c = cal.matrix @ (np.asarray(s.field) - cal.offset)
+        c = cal.body_matrix @ (np.asarray(s.field) - cal.offset)
         cx, cy, cz = float(c[0]), float(c[1]), float(c[2])
         if acc is None:
             self.counters["level_assumed"] += 1

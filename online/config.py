@@ -101,6 +101,11 @@ class EstimatorConfig:
     #: A candidate replaces the calibration in force only when its fit error on
     #: the recent samples is lower by at least this fraction.
     min_improvement: float = 0.02
+    #: Alignment of the magnetometer to the accelerometer (needs accelerometer
+    #: samples): 1-sigma prior (deg) of each rotation component; 0 disables it.
+    alignment_prior_deg: float = 10.0
+    #: A larger estimated misalignment (deg) is refused (a wrong mount setting).
+    max_misalignment_deg: float = 15.0
     #: Inclination (deg) of the reference field used for the heading uncertainty.
     reference_inclination_deg: float = 60.0
 
@@ -134,7 +139,7 @@ class EstimatorConfig:
         )
         for name in (
             "min_cell_samples", "max_condition", "min_plane_z_spread",
-            "restricted_model_error_factor", "max_fit_error",
+            "restricted_model_error_factor", "max_misalignment_deg", "max_fit_error",
             "outlier_gate", "outlier_sigmas", "outlier_gate_min", "cold_outlier_gate",
             "max_heading_uncertainty_deg", "max_plane_elevation_spread_deg",
         ):
@@ -145,6 +150,7 @@ class EstimatorConfig:
         )
         _check(0 <= self.min_improvement < 1, "min_improvement", "in [0, 1)", self)
         _check(self.evaluate_growth >= 0, "evaluate_growth", ">= 0", self)
+        _check(self.alignment_prior_deg >= 0, "alignment_prior_deg", ">= 0", self)
         _check(
             self.outlier_gate_min <= self.outlier_gate, "outlier_gate_min", "<= outlier_gate", self
         )

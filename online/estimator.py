@@ -43,7 +43,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from . import plane, quadric
+from . import accel_moments, plane, quadric
 from .config import EstimatorConfig
 from .coverage import COARSE_BANDS, COARSE_SECTORS, CoverageMap, cell_index
 from .extraction import calibration_from_ellipsoid, symmetric_sqrt
@@ -158,7 +158,7 @@ class OnlineCalibrator:
         self._scale = 1.0
         self._z = np.zeros((quadric.N_AUG, quadric.N_AUG))
         self._z_prior: np.ndarray | None = None
-        self._moments = np.zeros((plane.N_MOM, plane.N_MOM))  # tilt-aided plane rows
+        self._moments = np.zeros((accel_moments.N_MOM, accel_moments.N_MOM))  # accel x mag
         self._prior_set_at = 0
         self._ref_pos = 0  # arrival position the decayed sums refer to
         # samples waiting for their disturbance window
@@ -465,7 +465,7 @@ class OnlineCalibrator:
             good &= np.linalg.norm(np.where(good[:, None], acc, 1.0), axis=1) > 0
             self.n_bad_accel += int(np.count_nonzero(~good & ~missing))
         if good is not None and np.any(good):
-            r = plane.accel_rows(u[good], acc[good])
+            r = accel_moments.rows(u[good], acc[good])
             if w is None:
                 self._moments += r.T @ r
             else:
@@ -671,7 +671,9 @@ class OnlineCalibrator:
         if e is None:
             return _Candidate(self._n_fit, model, coverage, not_ellipsoid=why)
         tilt_aided = False
-        if model is FitModel.PLANE and self._moments[4, 4] >= cfg.min_samples:
+        if model is FitModel.PLANE and self._moments[accel_moments.I_ONE, accel_moments.I_ONE] >= (
+            cfg.min_samples
+        ):
             aided = plane.tilt_aided_theta(z, self._moments, theta)
             e_aided = None
             if aided is not None:
@@ -734,7 +736,7 @@ class OnlineCalibrator:
             return
         lmat = quadric.renormalisation(self._x0, self._scale, x0_new, s_new)
         self._z = quadric.transform_information(self._z, lmat)
-        pm = np.linalg.inv(plane.renormalisation(self._x0, self._scale, x0_new, s_new))
+        pm = np.linalg.inv(accel_moments.renormalisation(self._x0, self._scale, x0_new, s_new))
         self._moments = pm @ self._moments @ pm.T
         if self._z_prior is not None:
             self._z_prior = quadric.transform_information(self._z_prior, lmat)
@@ -786,10 +788,40 @@ class OnlineCalibrator:
             )
         except CalibrationError:
             return None
+        extra: dict = {}
         if cand.model is FitModel.PLANE:
-            z_row = "accelerometer" if cand.tilt_aided else "nominal"
-            cal = replace(cal, extra={"plane_z_row": z_row})
-        return cal
+            extra["plane_z_row"] = "accelerometer" if cand.tilt_aided else "nominal"
+        cal = self._with_alignment(cal, extra)
+        return replace(cal, extra={**cal.extra, **extra})
+
+    def _with_alignment(self, cal: Calibration, extra: dict) -> Calibration:
+        """Estimate the magnetometer-to-accelerometer rotation (when there is accel data)."""
+        cfg = self.config
+        n_acc = float(self._moments[accel_moments.I_ONE, accel_moments.I_ONE])
+        if cfg.alignment_prior_deg <= 0 or n_acc < cfg.min_samples:
+            return cal
+        w = cal.matrix / cal.field_strength * self._scale  # unit field, normalised u
+        k = cal.matrix / cal.field_strength @ (cal.offset - self._x0)
+        al = accel_moments.alignment(self._moments, w, k, prior_sigma_deg=cfg.alignment_prior_deg)
+        if al is None:
+            return cal
+        angle = float(np.linalg.norm(al.rotvec_deg))
+        info = {"rotation_deg": list(al.rotvec_deg), "sigma_deg": list(al.sigma_deg),
+                "samples": int(al.samples), "dip_deg": al.dip_deg,
+                "source": "accelerometer (constant vertical field)"}
+        if angle > cfg.max_misalignment_deg:
+            info["refused"] = (f"misalignment {angle:.1f} deg > {cfg.max_misalignment_deg:.1f} "
+                               "deg: check the mount setting")
+            extra["alignment"] = info
+            return cal
+        extra["alignment"] = info
+        # tilt error of the alignment turns into heading error ~ tan(inclination)
+        tilt_sigma = math.hypot(al.sigma_deg[0], al.sigma_deg[1]) / math.sqrt(2.0)
+        tan_inc = math.tan(math.radians(cfg.reference_inclination_deg))
+        unc = cal.heading_uncertainty_deg
+        if unc is not None:
+            unc = math.hypot(unc, tilt_sigma * tan_inc)
+        return replace(cal, alignment=al.matrix, heading_uncertainty_deg=unc)
 
     def _apply(self, d: Decision) -> None:
         self.candidate = d.candidate

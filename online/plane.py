@@ -14,8 +14,8 @@ z row c_z = w . u + o (relative to the horizontal rows):
     d_z (w . u) + kappa + (d_x c_x + d_y c_y) = 0,   kappa ~ o - V
 
 (d_z o is taken as o: d_z differs from 1 by tilt^2 / 2). The regression is kept
-as moments of r = [d_z u, 1, d_x u_x, d_x u_y, d_y u_x, d_y u_y, d_x, d_y]
-(11 values; see :func:`accel_rows`), so it is recursive like the quadric. The z
+from the accelerometer moments of :mod:`online.accel_moments`, so it is
+recursive like the quadric. The z
 scale found this way fixes A_zz of the plane quadric, which is then solved again:
 its magnitude condition gives the offset (z included) with a consistent scale.
 """
@@ -27,40 +27,9 @@ import math
 import numpy as np
 
 from . import quadric
+from .accel_moments import I_ONE, q_index
 from .extraction import symmetric_sqrt
 from .types import FitModel
-
-N_MOM = 11
-
-
-def accel_rows(u: np.ndarray, accel: np.ndarray) -> np.ndarray:
-    """Moment rows r (N, 11) for normalised samples u (N, 3) and specific force (N, 3)."""
-    d = -accel / np.linalg.norm(accel, axis=1)[:, None]
-    out = np.empty((u.shape[0], N_MOM))
-    out[:, 0:3] = d[:, 2:3] * u
-    out[:, 3] = d[:, 2]
-    out[:, 4] = 1.0
-    out[:, 5] = d[:, 0] * u[:, 0]
-    out[:, 6] = d[:, 0] * u[:, 1]
-    out[:, 7] = d[:, 1] * u[:, 0]
-    out[:, 8] = d[:, 1] * u[:, 1]
-    out[:, 9] = d[:, 0]
-    out[:, 10] = d[:, 1]
-    return out
-
-
-def renormalisation(
-    x0_old: np.ndarray, s_old: float, x0_new: np.ndarray, s_new: float
-) -> np.ndarray:
-    """P (11, 11) with r_old = P r_new for the same sample (u_old = a u_new + t)."""
-    a = s_new / s_old
-    t = (np.asarray(x0_new, dtype=float) - np.asarray(x0_old, dtype=float)) / s_old
-    p = np.eye(N_MOM)
-    for i in range(3):
-        p[i, i], p[i, 3] = a, t[i]
-    for row, col, ti in ((5, 9, t[0]), (6, 9, t[1]), (7, 10, t[0]), (8, 10, t[1])):
-        p[row, row], p[row, col] = a, ti
-    return p
 
 
 def _z_row(theta: np.ndarray, moments: np.ndarray) -> np.ndarray | None:
@@ -74,9 +43,10 @@ def _z_row(theta: np.ndarray, moments: np.ndarray) -> np.ndarray | None:
     coef = np.array(
         [w2[0, 0], w2[0, 1], w2[1, 0], w2[1, 1], -(w2 @ cu[:2])[0], -(w2 @ cu[:2])[1]]
     )
-    ia = [0, 1, 2, 4]
+    ia = [q_index(2, 0), q_index(2, 1), q_index(2, 2), I_ONE]  # d_z u, 1
+    ib = [q_index(0, 0), q_index(0, 1), q_index(1, 0), q_index(1, 1), 9, 10]  # d_x u_xy, ...
     m_aa = moments[np.ix_(ia, ia)]
-    m_ab = moments[np.ix_(ia, list(range(5, 11)))]
+    m_ab = moments[np.ix_(ia, ib)]
     try:
         sol = np.linalg.solve(m_aa, -m_ab @ coef)
     except np.linalg.LinAlgError:

@@ -42,6 +42,10 @@ def to_record(cal: Calibration) -> dict[str, Any]:
         "heading_uncertainty_deg": cal.heading_uncertainty_deg,
     }
     rec.update(cal.extra)
+    if cal.alignment is not None:
+        info = dict(cal.extra.get("alignment", {}))
+        info["matrix"] = [[float(v) for v in row] for row in cal.alignment]
+        rec["alignment"] = info
     return rec
 
 
@@ -108,6 +112,12 @@ def from_record(rec: Any) -> Calibration:
         raise CalibrationError(f"calibration record: unknown model {rec.get('model')!r}") from None
     unc = rec.get("heading_uncertainty_deg")
     unc = None if unc is None else _number(rec, "heading_uncertainty_deg", unc)
+    alignment = None
+    if rec.get("alignment") is not None:
+        al = rec["alignment"]
+        if not isinstance(al, dict) or "matrix" not in al:
+            raise CalibrationError("calibration record: alignment must be an object with 'matrix'")
+        alignment = _vector(al, "matrix", (3, 3))
     created = rec.get("created")
     known = {
         "format", "offset", "matrix", "field_strength", "units", "convention", "seed_model",
@@ -118,4 +128,5 @@ def from_record(rec: Any) -> Calibration:
         convention=rec.get("convention"), seed_model=seed, quality=quality, model=model,
         heading_uncertainty_deg=unc, created=created if isinstance(created, str) else None,
         extra={k: v for k, v in rec.items() if k not in known},
+        alignment=alignment,
     )

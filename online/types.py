@@ -157,6 +157,10 @@ class Calibration:
     heading_uncertainty_deg: float | None = None
     created: str | None = None
     extra: dict = field(default_factory=dict)
+    #: Rotation (3, 3) from the magnetometer's axes to the body (accelerometer)
+    #: axes, estimated from the accelerometer; None when not estimated. The field
+    #: in the body frame is ``alignment @ matrix @ (raw - offset)``.
+    alignment: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         off = np.array(self.offset, dtype=float).reshape(3)
@@ -177,11 +181,28 @@ class Calibration:
         mat.setflags(write=False)
         object.__setattr__(self, "offset", off)
         object.__setattr__(self, "matrix", mat)
+        if self.alignment is not None:
+            rot = np.array(self.alignment, dtype=float).reshape(3, 3)
+            if not (np.all(np.isfinite(rot)) and np.allclose(rot @ rot.T, np.eye(3), atol=1e-6)
+                    and abs(np.linalg.det(rot) - 1.0) < 1e-6):
+                raise CalibrationError("alignment must be a rotation matrix (orthonormal, det +1)")
+            rot.setflags(write=False)
+            object.__setattr__(self, "alignment", rot)
 
     def apply(self, raw: np.ndarray) -> np.ndarray:
         """Correct raw samples, (3,) or (N, 3) raw units -> field in ``units``."""
         raw = np.asarray(raw, dtype=float)
         return (raw - self.offset) @ self.matrix.T
+
+    @property
+    def body_matrix(self) -> np.ndarray:
+        """``alignment @ matrix``: raw (minus offset) to the field in the body frame."""
+        return self.matrix if self.alignment is None else self.alignment @ self.matrix
+
+    def apply_body(self, raw: np.ndarray) -> np.ndarray:
+        """Correct raw samples and rotate them into the body frame (FRD)."""
+        raw = np.asarray(raw, dtype=float)
+        return (raw - self.offset) @ self.body_matrix.T
 
     @property
     def ellipsoid(self) -> Ellipsoid:

@@ -388,3 +388,45 @@ def test_real_change_of_offset_is_detected_and_recalibrated():
     assert new is not old
     assert sim.heading_error_deg(new.offset, new.matrix, second).rms_deg < 0.2
     assert math.isfinite(new.heading_uncertainty_deg)
+
+
+# ---------------------------------------------------------------- alignment
+def test_magnetometer_to_accelerometer_misalignment_is_estimated():
+    """A sensor rotated by a few degrees: the ellipsoid cannot see it, the accelerometer can."""
+    from scipy.spatial.transform import Rotation
+
+    for seed in range(3):
+        rng = np.random.default_rng(400 + seed)
+        dist = sim.Distortion.random(rng, F_UT, scale_spread=0.2, max_angle_deg=5.0)
+        fig8 = sim.figure8(1500, rng, distortion=dist, noise_rel=0.005)
+        drive = sim.level_drive(3000, rng, turns=5, distortion=dist, noise_rel=0.005)
+        rec = sim.concat(fig8, drive)
+        est = _run(rec.raw, rec.accel)
+        cal = est.calibration
+        assert cal.alignment is not None and "alignment" in cal.extra
+        # body_matrix @ K is (up to scale) the identity: the residual rotation is tiny
+        r = cal.body_matrix @ dist.k
+        residual = Rotation.from_matrix(r / np.cbrt(np.linalg.det(r))).magnitude()
+        assert math.degrees(residual) < 0.2
+        # the plain symmetric matrix leaves degrees of heading error in the level drive
+        lvl = slice(1500, None)
+        for m, limit in ((cal.body_matrix, 1.0), (cal.matrix, None)):
+            h = magnetic_heading_deg((rec.raw_clean[lvl] - cal.offset) @ m.T,
+                                     rec.accel_clean[lvl])
+            err = (h - rec.yaw_deg[lvl] + 180.0) % 360.0 - 180.0
+            rms = float(np.sqrt(np.mean(err**2)))
+            if limit is not None:
+                assert rms < limit, (seed, rms)
+            else:
+                unaligned = rms
+        assert unaligned > 1.0  # the test case does need the alignment
+
+
+def test_alignment_can_be_disabled_and_without_accel_is_absent():
+    rng = np.random.default_rng(410)
+    rec = sim.tumble(2000, rng, distortion=sim.Distortion.random(rng, F_UT))
+    assert _run(rec.raw).calibration.alignment is None
+    off = _run(rec.raw, rec.accel, config=EstimatorConfig(alignment_prior_deg=0.0))
+    assert off.calibration.alignment is None
+    on = _run(rec.raw, rec.accel)
+    assert on.calibration.alignment is not None

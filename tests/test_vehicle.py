@@ -64,9 +64,9 @@ def test_headings_converge_and_calibration_is_persisted(tmp_path):
         p.on_accel(AccelSample(100.0 + i, i, more.accel[i]))
         out = p.on_mag(MagSample(100.0 + i, i, more.raw[i]))
         cal = p.estimator.calibration  # the one in force for this sample
-        want = float(magnetic_heading_deg(cal.apply(more.raw[i]), more.accel[i]))
+        want = float(magnetic_heading_deg(cal.apply_body(more.raw[i]), more.accel[i]))
         assert abs(_wrap(out.heading_deg - want)) < 1e-6
-        assert np.allclose(out.field, cal.apply(more.raw[i]))
+        assert np.allclose(out.field, cal.apply_body(more.raw[i]))
     # and the calibration itself is good (up to the unobservable constant rotation)
     assert sim.heading_error_deg(cal.offset, cal.matrix, rec).rms_deg < 0.5
 

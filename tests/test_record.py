@@ -1,0 +1,54 @@
+"""The calibration record: round trip and refusal of bad records."""
+
+from __future__ import annotations
+
+import copy
+import json
+
+import numpy as np
+import pytest
+
+from magsphere import simulation as sim
+from online import OnlineCalibrator
+from online.record import FORMAT, from_record, to_record
+from online.types import CalibrationError
+
+
+@pytest.fixture(scope="module")
+def cal():
+    rng = np.random.default_rng(0)
+    rec = sim.tumble(2000, rng, distortion=sim.Distortion.random(rng, 50.0))
+    est = OnlineCalibrator(field_strength=50.0)
+    est.update_many(rec.raw, rec.accel)
+    est.finish()
+    return est.calibration
+
+
+def test_round_trip_keeps_everything(cal):
+    rec = json.loads(json.dumps(to_record(cal)))
+    assert rec["format"] == FORMAT and rec["state"] == "accepted"
+    for key in ("offset", "matrix", "field_strength", "units", "convention", "seed_model",
+                "quality", "created"):
+        assert key in rec
+    back = from_record(rec)
+    assert np.allclose(back.offset, cal.offset) and np.allclose(back.matrix, cal.matrix)
+    assert back.alignment is not None and np.allclose(back.alignment, cal.alignment)
+    assert np.allclose(back.body_matrix, cal.body_matrix)
+    assert back.seed_model == cal.seed_model and back.model is cal.model
+
+
+@pytest.mark.parametrize("edit, key", [
+    (lambda r: r.update(format="other/1"), "format"),
+    (lambda r: r.update(state="rejected"), "state"),
+    (lambda r: r.update(offset=[1, 2]), "offset"),
+    (lambda r: r["matrix"][0].__setitem__(0, None), "matrix"),
+    (lambda r: r.update(field_strength=-1), "field_strength"),
+    (lambda r: r["seed_model"].pop("kx"), "seed_model.kx"),
+    (lambda r: r["quality"].update(positive_definite=False), "positive_definite"),
+    (lambda r: r["alignment"].update(matrix=[[2, 0, 0], [0, 1, 0], [0, 0, 1]]), "alignment"),
+])
+def test_bad_records_are_refused_naming_the_key(cal, edit, key):
+    rec = copy.deepcopy(json.loads(json.dumps(to_record(cal))))
+    edit(rec)
+    with pytest.raises(CalibrationError, match=key):
+        from_record(rec)
