@@ -23,7 +23,7 @@ from online.batch import (
 from online.seed_model import PAPER_MODEL, PAPER_OFFSET_V, k_matrix
 from online.types import CalibrationError, Ellipsoid
 
-DATA_DIR = pathlib.Path("/work/shared/data/ck_explorer_accmag")
+DATA_DIR = pathlib.Path(__file__).resolve().parents[2] / "shared" / "data" / "ck_explorer_accmag"
 TOL = 1e-6
 
 
