@@ -70,6 +70,12 @@ class EstimatorConfig:
     max_fit_error: float = 0.05
     #: Largest accepted 1-sigma heading uncertainty (deg) of a new calibration.
     max_heading_uncertainty_deg: float = 2.0
+    #: A sample with a component beyond this (raw units) is out of range: gated,
+    #: counted, never used (saturation of the number format, a bit flip).
+    max_abs_raw: float = 1.0e9
+    #: ... and so is a sample farther than this many field radii from the current
+    #: centre estimate (no sensor reads a thousand times the Earth's field).
+    max_sample_radius: float = 1000.0
     #: A sample whose corrected magnitude differs from F by more than
     #: ``outlier_sigmas`` times the fit error of the (full ellipsoid) calibration in
     #: force is an outlier (counted, not used); the gate is kept within
@@ -139,7 +145,8 @@ class EstimatorConfig:
         )
         for name in (
             "min_cell_samples", "max_condition", "min_plane_z_spread",
-            "restricted_model_error_factor", "max_misalignment_deg", "max_fit_error",
+            "restricted_model_error_factor", "max_misalignment_deg", "max_abs_raw",
+            "max_sample_radius", "max_fit_error",
             "outlier_gate", "outlier_sigmas", "outlier_gate_min", "cold_outlier_gate",
             "max_heading_uncertainty_deg", "max_plane_elevation_spread_deg",
         ):

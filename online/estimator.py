@@ -58,7 +58,9 @@ from .types import (
 )
 
 _PRIOR_DIRECTIONS = 80
-_CHUNK = 1 << 16  # vectorised path: samples per block (stays in cache)
+_CHUNK = 1 << 16
+#: Accelerometer samples outside this range of |f| (m/s^2) carry no usable tilt.
+_MIN_ACCEL, _MAX_ACCEL = 1e-3, 1e3  # vectorised path: samples per block (stays in cache)
 
 
 @dataclass(frozen=True, slots=True)
@@ -82,9 +84,10 @@ class EstimatorStatus:
     message: str
     samples_received: int
     samples_used: int
-    outliers: int
+    outliers: int  # gated samples, the out-of-range ones included
     disturbed: int
     non_finite: int
+    out_of_range: int
     pending: int
     evaluations: int
     acceptances: int
@@ -186,6 +189,7 @@ class OnlineCalibrator:
         self.n_disturbed = 0
         self.n_non_finite = 0
         self.n_bad_accel = 0
+        self.n_out_of_range = 0
         self.n_evaluations = 0
         self.n_acceptances = 0
         self._next_eval = cfg.evaluate_every
@@ -283,6 +287,7 @@ class OnlineCalibrator:
             outliers=self.n_outliers,
             disturbed=self.n_disturbed,
             non_finite=self.n_non_finite,
+            out_of_range=self.n_out_of_range,
             pending=self.n_arrived - self.n_decided,
             evaluations=self.n_evaluations,
             acceptances=self.n_acceptances,
@@ -375,11 +380,26 @@ class OnlineCalibrator:
         """Gate arrived samples (N, 3) and use those whose window is complete."""
         if raw.shape[0] == 0:
             return
+        cfg = self.config
+        absurd = np.max(np.abs(raw), axis=1) > cfg.max_abs_raw
         if self._x0 is None:
-            self._x0 = raw[0].copy()
-            self._scale = float(np.linalg.norm(raw[0])) or 1.0
-            self._coverage = CoverageMap(self._x0)
-        flags = self._outlier_flags(raw)
+            ok = np.nonzero(~absurd)[0]
+            if ok.size:
+                first = raw[ok[0]]
+                self._x0 = first.copy()
+                self._scale = float(np.linalg.norm(first)) or 1.0
+                self._coverage = CoverageMap(self._x0)
+        if self._x0 is not None:
+            far = np.max(np.abs(raw - self._x0), axis=1) > cfg.max_sample_radius * self._scale
+            absurd |= far
+        n_absurd = int(np.count_nonzero(absurd))
+        with np.errstate(over="ignore", invalid="ignore"):
+            flags = self._outlier_flags(raw) if self._x0 is not None else absurd.copy()
+        if n_absurd:
+            # out of range (saturation, a bit flip): gated like an outlier, and part of
+            # the disturbance window, but never near the information matrix
+            self.n_out_of_range += n_absurd
+            flags = flags | absurd
         if self._pend_raw.shape[0] == 0:
             self._pend_raw, self._pend_acc, self._pend_flag = raw, acc, flags
         else:
@@ -461,8 +481,9 @@ class OnlineCalibrator:
         if np.all(missing):
             good = None
         else:
-            good = np.all(np.isfinite(acc), axis=1)
-            good &= np.linalg.norm(np.where(good[:, None], acc, 1.0), axis=1) > 0
+            good = np.all(np.isfinite(acc), axis=1) & np.all(np.abs(acc) < _MAX_ACCEL, axis=1)
+            norm = np.linalg.norm(np.where(good[:, None], acc, 1.0), axis=1)
+            good &= (norm > _MIN_ACCEL) & (norm < _MAX_ACCEL)
             self.n_bad_accel += int(np.count_nonzero(~good & ~missing))
         if good is not None and np.any(good):
             r = accel_moments.rows(u[good], acc[good])

@@ -96,7 +96,7 @@ def roll_pitch_rad(accel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         raise ValueError(f"accel row {i} has zero norm: tilt is undefined")
     fx, fy, fz = f[:, 0], f[:, 1], f[:, 2]
     roll = np.arctan2(-fy, -fz)
-    pitch = np.arctan2(fx, np.sqrt(fy * fy + fz * fz))
+    pitch = np.arctan2(fx, np.hypot(fy, fz))  # hypot: no overflow for huge values
     if single:
         return roll[0], pitch[0]
     return roll, pitch
@@ -214,7 +214,7 @@ def magnetic_heading_deg_scalar(
         if ax == 0.0 and ay == 0.0 and az == 0.0:
             raise ValueError("accel has zero norm: tilt is undefined")
         roll = math.atan2(-ay, -az)
-        pitch = math.atan2(ax, math.sqrt(ay * ay + az * az))
+        pitch = math.atan2(ax, math.hypot(ay, az))
         sr, cr = math.sin(roll), math.cos(roll)
         sp, cp = math.sin(pitch), math.cos(pitch)
         h_x = mx * cp + my * sr * sp + mz * cr * sp
