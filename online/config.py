@@ -84,6 +84,10 @@ class EstimatorConfig:
     outlier_sigmas: float = 5.0
     outlier_gate_min: float = 0.02
     outlier_gate: float = 0.3
+    #: In directions the calibration in force was not fitted on (uncovered cells)
+    #: it is an extrapolation: the magnitude and dip gates there are this many
+    #: times wider, so new directions come in and the coverage can grow.
+    uncovered_gate_factor: float = 3.0
     #: Before any calibration is in force, after a fit was rejected for its fit
     #: error the fit is re-seeded robustly from the recent samples and later samples
     #: are gated against it with this looser gate (fraction of F).
@@ -105,13 +109,25 @@ class EstimatorConfig:
     #: force ("never worse").
     recent_samples: int = 500
     #: A candidate replaces the calibration in force only when its fit error on
-    #: the recent samples is lower by at least this fraction.
+    #: the recent samples is lower by at least this fraction, or when it is no
+    #: worse there and its heading uncertainty is lower by at least
+    #: ``min_uncertainty_improvement`` (a fraction).
     min_improvement: float = 0.02
+    min_uncertainty_improvement: float = 0.1
     #: Alignment of the magnetometer to the accelerometer (needs accelerometer
     #: samples): 1-sigma prior (deg) of each rotation component; 0 disables it.
     alignment_prior_deg: float = 10.0
     #: A larger estimated misalignment (deg) is refused (a wrong mount setting).
     max_misalignment_deg: float = 15.0
+    #: An accelerometer sample is taken as the gravity direction only when
+    #: | |f| - g | is within this (m/s^2); others (braking, cornering) are not used
+    #: for the alignment, the plane model or the dip gate.
+    static_accel_tolerance: float = 0.5
+    #: Under a full-ellipsoid calibration with an alignment, a sample (with a
+    #: quasi-static accelerometer, in a direction the calibration was fitted on)
+    #: whose field dip differs from the fitted dip by more than this (deg) is an
+    #: outlier: it catches disturbances that keep the magnitude.
+    dip_gate_deg: float = 6.0
     #: Inclination (deg) of the reference field used for the heading uncertainty.
     reference_inclination_deg: float = 60.0
 
@@ -146,7 +162,8 @@ class EstimatorConfig:
         for name in (
             "min_cell_samples", "max_condition", "min_plane_z_spread",
             "restricted_model_error_factor", "max_misalignment_deg", "max_abs_raw",
-            "max_sample_radius", "max_fit_error",
+            "max_sample_radius", "static_accel_tolerance", "dip_gate_deg",
+            "uncovered_gate_factor", "max_fit_error",
             "outlier_gate", "outlier_sigmas", "outlier_gate_min", "cold_outlier_gate",
             "max_heading_uncertainty_deg", "max_plane_elevation_spread_deg",
         ):
@@ -156,6 +173,8 @@ class EstimatorConfig:
             "reference_inclination_deg", "in [0, 90)", self,
         )
         _check(0 <= self.min_improvement < 1, "min_improvement", "in [0, 1)", self)
+        _check(0 <= self.min_uncertainty_improvement < 1, "min_uncertainty_improvement",
+               "in [0, 1)", self)
         _check(self.evaluate_growth >= 0, "evaluate_growth", ">= 0", self)
         _check(self.alignment_prior_deg >= 0, "alignment_prior_deg", ">= 0", self)
         _check(

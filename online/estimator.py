@@ -58,9 +58,17 @@ from .types import (
 )
 
 _PRIOR_DIRECTIONS = 80
-_CHUNK = 1 << 16
+_CHUNK = 1 << 16  # vectorised path: samples per block (stays in cache)
 #: Accelerometer samples outside this range of |f| (m/s^2) carry no usable tilt.
-_MIN_ACCEL, _MAX_ACCEL = 1e-3, 1e3  # vectorised path: samples per block (stays in cache)
+_MIN_ACCEL, _MAX_ACCEL = 1e-3, 1e3
+STANDARD_GRAVITY = 9.80665  # m/s^2
+
+
+def _quasi_static(acc: np.ndarray, tolerance: float) -> np.ndarray:
+    """True where the specific force (m/s^2) is within ``tolerance`` of |g|."""
+    with np.errstate(invalid="ignore", over="ignore"):
+        n = np.linalg.norm(acc, axis=1)
+        return np.isfinite(n) & (np.abs(n - STANDARD_GRAVITY) <= tolerance)
 
 
 @dataclass(frozen=True, slots=True)
@@ -112,6 +120,7 @@ class _Candidate:
     current_recent_error: float = math.inf
     tilt_aided: bool = False
     no_excitation: str = ""
+    final: bool = False  # the end-of-stream evaluation
 
 
 def fibonacci_directions(n: int) -> np.ndarray:
@@ -163,6 +172,7 @@ class OnlineCalibrator:
         self._z_prior: np.ndarray | None = None
         self._moments = np.zeros((accel_moments.N_MOM, accel_moments.N_MOM))  # accel x mag
         self._prior_set_at = 0
+        self._prior_coverage = 0.0  # data coverage of the fit the prior was anchored on
         self._ref_pos = 0  # arrival position the decayed sums refer to
         # samples waiting for their disturbance window
         self._buf: list[tuple[float, float, float, float, float, float]] = []
@@ -185,11 +195,13 @@ class OnlineCalibrator:
         # only samples in these cells are gated: elsewhere a sample is news, not an
         # outlier, since the calibration is an extrapolation there
         self._gate_cells: np.ndarray | None = None
+        self._gate_dip: float | None = None  # deg, from the alignment of the calibration
         self.n_outliers = 0
         self.n_disturbed = 0
         self.n_non_finite = 0
         self.n_bad_accel = 0
         self.n_out_of_range = 0
+        self.n_dynamic_accel = 0
         self.n_evaluations = 0
         self.n_acceptances = 0
         self._next_eval = cfg.evaluate_every
@@ -394,7 +406,7 @@ class OnlineCalibrator:
             absurd |= far
         n_absurd = int(np.count_nonzero(absurd))
         with np.errstate(over="ignore", invalid="ignore"):
-            flags = self._outlier_flags(raw) if self._x0 is not None else absurd.copy()
+            flags = self._outlier_flags(raw, acc) if self._x0 is not None else absurd.copy()
         if n_absurd:
             # out of range (saturation, a bit flip): gated like an outlier, and part of
             # the disturbance window, but never near the information matrix
@@ -408,7 +420,41 @@ class OnlineCalibrator:
             self._pend_flag = np.concatenate([self._pend_flag, flags])
         self._decide_pending(final=False)
 
-    def _outlier_flags(self, raw: np.ndarray) -> np.ndarray:
+    def _outlier_flags(self, raw: np.ndarray, acc: np.ndarray) -> np.ndarray:
+        flags = self._magnitude_flags(raw)
+        cal = self.calibration
+        if (cal is not None and self._gating and self._gate_dip is not None
+                and cal.model is FitModel.ELLIPSOID):
+            dip = self._dip_flags(raw, acc, cal, self.config.dip_gate_deg)
+            if self._gate_cells is not None and np.any(dip):
+                # where the calibration was not fitted it is an extrapolation: a
+                # sample there is news unless it is far off (the looser gate)
+                cells = cell_index(raw - cal.offset, COARSE_BANDS, COARSE_SECTORS)
+                loose = self._dip_flags(
+                    raw, acc, cal, self.config.dip_gate_deg * self.config.uncovered_gate_factor)
+                dip = np.where(self._gate_cells[cells], dip, loose)
+            flags |= dip
+        return flags
+
+    def _dip_flags(self, raw: np.ndarray, acc: np.ndarray, cal: Calibration,
+                   gate_deg: float) -> np.ndarray:
+        """True where the field's dip below the horizontal (from a quasi-static
+        accelerometer) is off by more than dip_gate_deg: a disturbance that keeps
+        the magnitude (a horizontal field added at the right heading) still turns
+        the field out of its dip."""
+        static = _quasi_static(acc, self.config.static_accel_tolerance)
+        if not np.any(static):
+            return np.zeros(raw.shape[0], dtype=bool)
+        c = (raw[static] - cal.offset) @ cal.body_matrix.T
+        d = -acc[static] / np.linalg.norm(acc[static], axis=1)[:, None]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            s = np.einsum("ij,ij->i", c, d) / np.linalg.norm(c, axis=1)
+        dip = np.degrees(np.arcsin(np.clip(s, -1.0, 1.0)))
+        out = np.zeros(raw.shape[0], dtype=bool)
+        out[static] = ~(np.abs(dip - self._gate_dip) <= gate_deg)
+        return out
+
+    def _magnitude_flags(self, raw: np.ndarray) -> np.ndarray:
         cfg = self.config
         cal = self.calibration
         if cal is not None and self._gating:
@@ -418,10 +464,13 @@ class OnlineCalibrator:
                 # restricted model's residual is systematic, so it gets the wide gate)
                 gate = min(max(cfg.outlier_sigmas * cal.quality.fit_error, cfg.outlier_gate_min),
                            cfg.outlier_gate)
-            flags = _off_shell(raw, cal.offset, cal.matrix / cal.field_strength, gate)
+            w_unit = cal.matrix / cal.field_strength
+            flags = _off_shell(raw, cal.offset, w_unit, gate)
             if self._gate_cells is not None and np.any(flags):
+                # outside the directions the calibration was fitted on: looser gate
                 cells = cell_index(raw - cal.offset, COARSE_BANDS, COARSE_SECTORS)
-                flags &= self._gate_cells[cells]
+                loose = _off_shell(raw, cal.offset, w_unit, gate * cfg.uncovered_gate_factor)
+                flags = np.where(self._gate_cells[cells], flags, loose)
             return flags
         if cal is None and self._gate_ref is not None:
             return _off_shell(raw, *self._gate_ref, cfg.cold_outlier_gate)
@@ -485,6 +534,10 @@ class OnlineCalibrator:
             norm = np.linalg.norm(np.where(good[:, None], acc, 1.0), axis=1)
             good &= (norm > _MIN_ACCEL) & (norm < _MAX_ACCEL)
             self.n_bad_accel += int(np.count_nonzero(~good & ~missing))
+            # only a quasi-static specific force is the gravity direction
+            static = np.abs(norm - STANDARD_GRAVITY) <= self.config.static_accel_tolerance
+            self.n_dynamic_accel += int(np.count_nonzero(good & ~static))
+            good &= static
         if good is not None and np.any(good):
             r = accel_moments.rows(u[good], acc[good])
             if w is None:
@@ -592,6 +645,7 @@ class OnlineCalibrator:
                 cand,
                 recent_error=_recent_error(candidate, recent),
                 current_recent_error=_recent_error(self.calibration, recent),
+                final=force,
             )
         decision = _decide(self.config, cand, self.calibration, candidate)
         if (
@@ -629,6 +683,7 @@ class OnlineCalibrator:
         self._z = np.zeros_like(self._z)
         self._moments = np.zeros_like(self._moments)
         self._z_prior = None
+        self._prior_coverage = 0.0
         self._coverage = CoverageMap(self._x0)
         self._recent_n = self._recent_i = 0
         self._bad_ema = 0.0
@@ -852,13 +907,17 @@ class OnlineCalibrator:
             self.n_acceptances += 1
             self._gating = True
             self._gate_cells = self._covered_cells(d.candidate.offset)
+            al = d.candidate.extra.get("alignment") if d.candidate.alignment is not None else None
+            self._gate_dip = None if al is None else float(al["dip_deg"])
             if (
                 self._lam < 1.0 and self.config.prior_weight_samples > 0
                 and self.last_coverage >= self.config.min_coverage_ellipsoid
+                and self.last_coverage > self._prior_coverage
             ):
                 # re-anchor the prior only on a calibration the data alone support;
                 # anchoring on fits that lean on the prior would let it random-walk
                 self._z_prior = self._prior_information(d.candidate.ellipsoid)
+                self._prior_coverage = self.last_coverage
                 self._prior_set_at = self.n_decided
         message = d.message
         if self.calibration is not None:
@@ -995,20 +1054,25 @@ def _never_worse(
     e_new, e_cur = cand.recent_error, cand.current_recent_error
     unc_cur = current.heading_uncertainty_deg
     unc_cur = math.inf if unc_cur is None else unc_cur
+    unc_new = candidate.heading_uncertainty_deg
+    unc_new = math.inf if unc_new is None else unc_new
     fits_better = e_new < e_cur * (1.0 - cfg.min_improvement)
     no_worse = e_new <= e_cur * (1.0 + cfg.min_improvement)
-    more_certain = cand.heading_uncertainty_deg < unc_cur
+    # hysteresis against a trickle of replacements; at the end of a log (final)
+    # the fit of all the data wins whenever it is no worse
+    margin = 0.0 if cand.final else cfg.min_uncertainty_improvement
+    more_certain = unc_new < unc_cur * (1.0 - margin) or (cand.final and unc_new <= unc_cur)
     if fits_better or (no_worse and more_certain):
         return Decision(
             EstimatorState.ACCEPTED, Reason.ACCEPTED,
             f"replaced: recent fit error {100 * e_new:.2f} % vs {100 * e_cur:.2f} %, heading "
-            f"uncertainty {cand.heading_uncertainty_deg:.2f} vs {unc_cur:.2f} deg",
+            f"uncertainty {unc_new:.2f} vs {unc_cur:.2f} deg",
             model, candidate, replace_current=True,
         )
     return Decision(
         EstimatorState.ACCEPTED, Reason.KEPT_CURRENT,
         f"kept current: candidate recent fit error {100 * e_new:.2f} % vs {100 * e_cur:.2f} %, "
-        f"heading uncertainty {cand.heading_uncertainty_deg:.2f} vs {unc_cur:.2f} deg",
+        f"heading uncertainty {unc_new:.2f} vs {unc_cur:.2f} deg",
         model, candidate,
     )
 

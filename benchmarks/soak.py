@@ -1,0 +1,137 @@
+"""Soak: hours of simulated driving at 50 Hz through a vehicle pipeline, as fast as possible.
+
+A calibration figure-8, then repeated level drives with occasional disturbance
+bursts and spikes, fed sample by sample (magnetometer and accelerometer) to the
+same :class:`magsphere.vehicle.VehiclePipeline` the service uses, with
+forgetting on. Reported: samples/s, RSS at start and end (flat memory), the
+drift of the accepted calibration (heading error of the calibration in force on
+the calibration figure-8, every simulated hour), exceptions (expected none).
+
+    python -m benchmarks.soak            # 24 simulated hours
+    python -m benchmarks.soak --hours 1  # shorter
+"""
+
+from __future__ import annotations
+
+import os
+
+for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")
+
+import argparse  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from benchmarks._common import machine_line, table  # noqa: E402
+from magsphere import simulation as sim  # noqa: E402
+from magsphere.vehicle import VehiclePipeline, VehicleSettings  # noqa: E402
+from online.config import EstimatorConfig  # noqa: E402
+from online.types import AccelSample, MagSample  # noqa: E402
+
+RATE_HZ = 50.0
+F_UT = 50.0
+
+
+def rss_mb() -> float:
+    """Resident set size of this process (MB), from /proc (Linux)."""
+    try:
+        with open("/proc/self/status", encoding="utf-8") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def soak(hours: float, seed: int = 0, out=sys.stdout) -> dict:
+    """Run the soak; returns the figures (also printed as a table)."""
+    rng = np.random.default_rng(seed)
+    dist = sim.Distortion.random(rng, F_UT, scale_spread=0.2, max_angle_deg=5.0)
+    fig8 = sim.figure8(3000, rng, distortion=dist, noise_rel=0.005)
+    hour = int(RATE_HZ * 3600)
+    block = 6000  # 2 min of driving per generated block
+    n_total = int(hours * hour)
+    cfg = EstimatorConfig(forgetting_factor=0.9999)
+    with tempfile.TemporaryDirectory(prefix="magsphere-soak-") as state:
+        settings = VehicleSettings(
+            vehicle="soak", state_dir=state, field_strength=F_UT, units="uT",
+            convention="symmetric", estimator=cfg, gyro=None, declination_deg=None,
+            pair_max_gap_s=0.2)
+        p = VehiclePipeline(settings)
+        seq = 0
+        t = 0.0
+
+        def feed(rec: sim.Recording) -> None:
+            nonlocal seq, t
+            for i in range(len(rec)):
+                p.on_accel(AccelSample(t, seq, rec.accel[i]))
+                p.on_mag(MagSample(t, seq, rec.raw[i]))
+                seq += 1
+                t += 1.0 / RATE_HZ
+            p.persist_if_due()
+
+        feed(fig8)
+        cal0 = p.estimator.calibration
+        err0 = sim.heading_error_deg(cal0.offset, cal0.matrix, fig8).rms_deg
+        rss0 = rss_mb()
+        t0 = time.perf_counter()
+        rows = []
+        errors = 0
+        done = 0
+        next_report = hour
+        while done < n_total:
+            n = min(block, n_total - done)
+            drive = sim.level_drive(n, rng, turns=max(1, n // 1500), distortion=dist,
+                                    noise_rel=0.005)
+            if rng.uniform() < 0.2:
+                drive = sim.add_burst(drive, float(rng.uniform(0, drive.t_s[-1] - 5.0)), 5.0,
+                                      rel=0.3, rng=rng)
+            drive = sim.add_spikes(drive, rng, rate=0.001)
+            try:
+                feed(drive)
+            except Exception as exc:  # counted: the soak must show none
+                errors += 1
+                out.write(f"exception: {exc!r}\n")
+            done += n
+            if done >= next_report or done >= n_total:
+                cal = p.estimator.calibration
+                err = sim.heading_error_deg(cal.offset, cal.matrix, fig8).rms_deg
+                rows.append([f"{done / hour:.2f}", f"{rss_mb():.1f}", f"{err:.3f}",
+                             p.estimator.status.acceptances, p.estimator.status.outliers,
+                             p.estimator.status.disturbed])
+                next_report += hour
+        dt = time.perf_counter() - t0
+        rss1 = rss_mb()
+    out.write(f"{machine_line()}\n\n")
+    out.write(f"Soak: {hours:g} simulated hours at {RATE_HZ:g} Hz ({n_total} samples) after a "
+              f"3000-sample figure-8; forgetting 0.9999; bursts and spikes.\n\n")
+    out.write(table(["hours", "RSS MB", "heading err of cal deg (figure-8 truth)",
+                     "acceptances", "outliers", "disturbed"], rows) + "\n\n")
+    figures = {
+        "samples": n_total, "seconds": dt, "samples_per_s": n_total / dt if dt > 0 else 0.0,
+        "rss_start_mb": rss0, "rss_end_mb": rss1, "err_start_deg": err0,
+        "err_end_deg": float(rows[-1][2]) if rows else err0, "exceptions": errors,
+    }
+    out.write(table(["figure", "value"], [[k, f"{v:.3f}" if isinstance(v, float) else v]
+                                          for k, v in figures.items()]) + "\n")
+    return figures
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--hours", type=float, default=24.0)
+    ap.add_argument("--quick", action="store_true", help="0.1 simulated hours")
+    ap.add_argument("--seed", type=int, default=0)
+    a = ap.parse_args(argv)
+    soak(0.1 if a.quick else a.hours, a.seed)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
