@@ -38,7 +38,7 @@ class EstimatorConfig:
     evaluate_every_accepted: int = 1500
     evaluate_growth: float = 0.1
     #: Samples folded into the information matrix per block (a read always flushes).
-    block_size: int = 64
+    block_size: int = 256
     #: Fewest samples for any fit.
     min_samples: int = 200
     #: Sphere coverage (fraction of the 80 equal-area cells holding data) needed
