@@ -21,6 +21,7 @@ unusable arguments or settings.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import dataclasses
 import json
@@ -47,8 +48,6 @@ EXIT_NO_CALIBRATION = 3
 #: First columns of the replay CSV, fixed by CONVENTIONS.md; then the extras.
 REPLAY_COLUMNS = ("t", "state", "heading_deg", "cx", "cy", "cz", "offset_x", "offset_y", "offset_z")
 REPLAY_EXTRA_COLUMNS = ("uncertainty_deg", "model")
-
-_RERUN_MESSAGE = "--rerun-save: Rerun output is not available in this version"
 
 
 class _UsageError(Exception):
@@ -221,14 +220,52 @@ def _cmd_fit(args: argparse.Namespace) -> int:
             ) from None
         what = "calibration" if code == EXIT_OK else f"record (state {record['state']})"
         _err(f"fit: wrote {what} to {args.output}")
+    if args.plot is not None or args.report is not None:
+        _write_fit_report(args, log, cal, est)
     return code
 
 
+def _write_fit_report(args: argparse.Namespace, log: LogData, cal: Calibration | None,
+                      est: OnlineCalibrator) -> None:
+    """--plot / --report: the report plots (also without an accepted calibration)."""
+    from viz.report import write_report, write_report_dir  # matplotlib only when asked
+
+    reason = "" if cal is not None else est.message
+    kwargs = {"reason": reason, "candidate": est.candidate,
+              "title": f"magsphere fit: {os.path.basename(log.source)}"}
+    if args.plot is not None:
+        try:
+            write_report(log.raw, cal, log.t_s, args.plot, **kwargs)
+        except OSError as exc:
+            raise _UsageError(f"--plot: cannot write {args.plot}: {exc.strerror or exc}") from None
+        _err(f"fit: wrote report plot to {args.plot}")
+    if args.report is not None:
+        try:
+            write_report_dir(args.report, log.raw, cal, log.t_s, **kwargs)
+        except OSError as exc:
+            raise _UsageError(
+                f"--report: cannot write {args.report}: {exc.strerror or exc}"
+            ) from None
+        _err(f"fit: wrote report to {os.path.join(args.report, 'index.md')}")
+
+
 # ----------------------------------------------------------------- replay
+def _open_view(path: str, source: str):
+    """The Rerun view of a replay, saving to ``path`` (viz is imported only when asked)."""
+    try:
+        with open(path, "wb"):
+            pass  # fail early, with a clear message, when the file cannot be written
+    except OSError as exc:
+        raise _UsageError(f"--rerun-save: cannot write {path}: {exc.strerror or exc}") from None
+    from viz.rerun_view import EstimatorView, VizSettings
+
+    stem = os.path.splitext(os.path.basename(source))[0] or "log"
+    rec_id = f"replay-{stem}-{datetime.now(UTC).strftime('%Y%m%dT%H%M%S.%fZ')}"
+    return EstimatorView(recording_id=rec_id, entity_root="vehicle/replay",
+                         settings=VizSettings(save=path))
+
+
 def _cmd_replay(args: argparse.Namespace) -> int:
-    if args.rerun_save is not None:
-        _err(_RERUN_MESSAGE)
-        return EXIT_ERROR
     config = _load_config(args.config)
     initial = _load_calibration(args.calibration) if args.calibration is not None else None
     log = _read_log(args.file)
@@ -240,13 +277,29 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     accel = log.accel
     if accel is None:
         _err("note: no accelerometer columns in the log: heading_deg assumes a level sensor")
+    view = _open_view(args.rerun_save, log.source) if args.rerun_save is not None else None
     try:
         out = open(args.output, "w", encoding="utf-8", newline="")
     except OSError as exc:
+        if view is not None:
+            view.close()
+            with contextlib.suppress(OSError):
+                os.remove(args.rerun_save)
         raise _UsageError(
             f"--output: cannot write {args.output}: {exc.strerror or exc}"
         ) from None
+    try:
+        code = _replay_rows(args, log, est, accel, out, view)
+    finally:
+        if view is not None:
+            view.close()
+    if view is not None:
+        _err(f"replay: Rerun recording written to {args.rerun_save}")
+    return code
 
+
+def _replay_rows(args, log, est, accel, out, view) -> int:
+    """The replay loop: one CSV row per sample used (and the Rerun view, if any)."""
     rows = 0
     rejected = 0
     no_tilt = 0
@@ -275,6 +328,9 @@ def _cmd_replay(args: argparse.Namespace) -> int:
                 writer.writerow((_fmt_t(t_all[i]), est.state.value, "", "", "", "", "", "", "",
                                  "", ""))
                 rows += 1
+                if view is not None:
+                    view.log_sample(i, t_all[i], (x, y, z), True, None)
+                    view.log_state(i, t_all[i], est)
                 continue
             if cal is not cal_seen:
                 cal_seen = cal
@@ -298,7 +354,13 @@ def _cmd_replay(args: argparse.Namespace) -> int:
             writer.writerow([_fmt_t(t_all[i]), est.state.value, _fmt(heading), _fmt(cx),
                              _fmt(cy), _fmt(cz), *fixed])
             rows += 1
+            if view is not None:
+                view.log_sample(i, t_all[i], (x, y, z), view.gate(est, (x, y, z)),
+                                (cx, cy, cz), heading_deg=heading)
+                view.log_state(i, t_all[i], est)
     est.finish()
+    if view is not None and log.samples:
+        view.log_state(log.samples - 1, log.t_s[-1], est, force=True)
     extra = ""
     if rejected:
         extra += f", {rejected} refused by the estimator (no row)"
@@ -353,6 +415,11 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("file", metavar="FILE", help="log file (CSV)")
     fit.add_argument("--output", "-o", metavar="CAL.json",
                      help="write the record to this file instead of stdout")
+    fit.add_argument("--plot", metavar="FILE.png",
+                     help="write a report plot: raw and corrected points, |m| before and "
+                          "after, sphere coverage, the parameters (also when no fit is accepted)")
+    fit.add_argument("--report", metavar="DIR",
+                     help="write the report as several PNGs and an index.md into DIR")
     _add_estimator_options(fit)
     fit.set_defaults(handler=_cmd_fit)
 
@@ -371,7 +438,9 @@ def build_parser() -> argparse.ArgumentParser:
     replay.add_argument("--calibration", metavar="CAL.json",
                         help="start from this calibration record (warm start)")
     replay.add_argument("--rerun-save", metavar="X.rrd",
-                        help="Rerun recording: not available in this version (exit 2)")
+                        help="also write a Rerun recording of the run (raw and corrected "
+                             "points, the fitted ellipsoid, parameters and quality over time, "
+                             "state changes); open it with `rerun X.rrd`")
     _add_estimator_options(replay)
     replay.set_defaults(handler=_cmd_replay)
 

@@ -336,12 +336,11 @@ def test_replay_bad_calibration(capsys, logs, tmp_path, kind):
         assert "matrix" in err
 
 
-def test_replay_rerun_save_not_available(capsys, logs, tmp_path):
+def test_replay_rerun_save_writes_a_recording(capsys, logs, tmp_path):
     out_csv, rrd = tmp_path / "out.csv", tmp_path / "x.rrd"
     code, out, err = run(capsys, "replay", logs["tumble"], "-o", out_csv, "--rerun-save", rrd)
-    assert code == 2
-    assert "--rerun-save: Rerun output is not available in this version" in err
-    assert not out_csv.exists() and not rrd.exists()
+    assert code == 0, err
+    assert out_csv.exists() and rrd.exists() and rrd.stat().st_size > 1000
 
 
 def test_replay_unreadable_input(capsys, tmp_path):
