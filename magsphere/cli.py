@@ -28,11 +28,14 @@ import json
 import math
 import os
 import sys
+from collections.abc import Iterator
 from datetime import UTC, datetime
 from typing import Any
 
+import numpy as np
+
 from magsphere import demo, run, simulate
-from magsphere.csvlog import LogData, LogFormatError, read_log
+from magsphere.csvlog import LogChunk, LogFormatError, LogStats, iter_log
 from magsphere.persistence import record_json, write_text_atomic
 from magsphere.settings import load_estimator_config
 from online.config import ConfigError, EstimatorConfig
@@ -40,6 +43,9 @@ from online.estimator import Decision, OnlineCalibrator
 from online.heading import magnetic_heading_deg_scalar
 from online.record import FORMAT, from_record, to_record
 from online.types import Calibration, CalibrationError, InvalidSample
+
+#: Most points a fit report plots (a log is subsampled to this many).
+_REPORT_MAX_POINTS = 200_000
 
 EXIT_OK = 0
 EXIT_ERROR = 2
@@ -92,11 +98,23 @@ def _load_config(path: str | None) -> EstimatorConfig:
         raise _UsageError(f"--config: {exc}") from None
 
 
-def _read_log(path: str) -> LogData:
+def _stream_log(path: str) -> tuple[LogStats, Iterator[LogChunk]]:
+    """Open a log for streaming (flat memory); format errors surface here, at once."""
+    stats = LogStats(path)
+    chunks = iter_log(path, stats)
     try:
-        return read_log(path)
+        first = next(chunks)
     except (LogFormatError, OSError) as exc:
         raise _UsageError(f"cannot read log: {exc}") from None
+
+    def all_chunks() -> Iterator[LogChunk]:
+        yield first
+        try:
+            yield from chunks
+        except (LogFormatError, OSError) as exc:
+            raise _UsageError(f"cannot read log: {exc}") from None
+
+    return stats, all_chunks()
 
 
 def _load_calibration(path: str) -> Calibration:
@@ -115,7 +133,7 @@ def _load_calibration(path: str) -> Calibration:
         raise _UsageError(f"--calibration: {path}: not a usable calibration: {exc}") from None
 
 
-def _skipped_text(log: LogData) -> str:
+def _skipped_text(log: LogStats) -> str:
     if not log.rows_skipped:
         return "0 rows skipped"
     detail = ", ".join(f"{k} {v}" for k, v in log.skipped_by_reason.items())
@@ -188,17 +206,21 @@ def _failure_record(
 # ----------------------------------------------------------------- fit
 def _cmd_fit(args: argparse.Namespace) -> int:
     config = _load_config(args.config)
-    log = _read_log(args.file)
+    log, chunks = _stream_log(args.file)
     field_strength, units = _field_settings(args)
     est = OnlineCalibrator(
         config, field_strength=field_strength, units=units, convention=args.convention
     )
-    if log.accel is not None:
-        est.update_many(log.raw, accel=log.accel)
-    else:
-        est.update_many(log.raw)
+    keep: list[LogChunk] = []  # what the report plots show (a bounded subsample)
+    kept = 0
+    for chunk in chunks:
+        est.update_many(chunk.raw, chunk.accel)
+        if args.plot is not None or args.report is not None:
+            stride = max(1, log.rows_used // _REPORT_MAX_POINTS)
+            keep.append(LogChunk(chunk.t_s[::stride], chunk.raw[::stride], None))
+            kept += keep[-1].t_s.shape[0]
     decision = est.finish()
-    _err(f"fit: {log.samples} samples read from {log.source} ({_skipped_text(log)}), "
+    _err(f"fit: {log.rows_used} samples read from {log.source} ({_skipped_text(log)}), "
          f"{_counters_text(est)}")
 
     cal = est.calibration
@@ -221,18 +243,20 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         what = "calibration" if code == EXIT_OK else f"record (state {record['state']})"
         _err(f"fit: wrote {what} to {args.output}")
     if args.plot is not None or args.report is not None:
-        _write_fit_report(args, log, cal, est)
+        sub = LogChunk(np.concatenate([c.t_s for c in keep]),
+                       np.concatenate([c.raw for c in keep]), None)
+        _write_fit_report(args, log.source, sub, cal, est)
     return code
 
 
-def _write_fit_report(args: argparse.Namespace, log: LogData, cal: Calibration | None,
-                      est: OnlineCalibrator) -> None:
+def _write_fit_report(args: argparse.Namespace, source: str, log: LogChunk,
+                      cal: Calibration | None, est: OnlineCalibrator) -> None:
     """--plot / --report: the report plots (also without an accepted calibration)."""
     from viz.report import write_report, write_report_dir  # matplotlib only when asked
 
     reason = "" if cal is not None else est.message
     kwargs = {"reason": reason, "candidate": est.candidate,
-              "title": f"magsphere fit: {os.path.basename(log.source)}"}
+              "title": f"magsphere fit: {os.path.basename(source)}"}
     if args.plot is not None:
         try:
             write_report(log.raw, cal, log.t_s, args.plot, **kwargs)
@@ -250,6 +274,17 @@ def _write_fit_report(args: argparse.Namespace, log: LogData, cal: Calibration |
 
 
 # ----------------------------------------------------------------- replay
+def _rows(chunks: Iterator[LogChunk]):
+    """(index, t_s, (x, y, z), accel tuple or None) for every usable row, streamed."""
+    i = 0
+    for c in chunks:
+        acc = c.accel.tolist() if c.accel is not None else None
+        for k, (t, r) in enumerate(zip(c.t_s.tolist(), c.raw.tolist(), strict=True)):
+            yield i, t, r, (acc[k] if acc is not None else None)
+            i += 1
+
+
+
 def _open_view(path: str, source: str):
     """The Rerun view of a replay, saving to ``path`` (viz is imported only when asked)."""
     try:
@@ -268,14 +303,13 @@ def _open_view(path: str, source: str):
 def _cmd_replay(args: argparse.Namespace) -> int:
     config = _load_config(args.config)
     initial = _load_calibration(args.calibration) if args.calibration is not None else None
-    log = _read_log(args.file)
+    log, chunks = _stream_log(args.file)
     field_strength, units = _field_settings(args, initial)
     est = OnlineCalibrator(
         config, field_strength=field_strength, units=units, convention=args.convention,
         initial=initial,
     )
-    accel = log.accel
-    if accel is None:
+    if not log.has_accel:
         _err("note: no accelerometer columns in the log: heading_deg assumes a level sensor")
     view = _open_view(args.rerun_save, log.source) if args.rerun_save is not None else None
     try:
@@ -289,7 +323,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
             f"--output: cannot write {args.output}: {exc.strerror or exc}"
         ) from None
     try:
-        code = _replay_rows(args, log, est, accel, out, view)
+        code = _replay_rows(args, log, chunks, est, out, view)
     finally:
         if view is not None:
             view.close()
@@ -298,22 +332,20 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     return code
 
 
-def _replay_rows(args, log, est, accel, out, view) -> int:
+def _replay_rows(args, log: LogStats, chunks: Iterator[LogChunk], est, out, view) -> int:
     """The replay loop: one CSV row per sample used (and the Rerun view, if any)."""
     rows = 0
     rejected = 0
     no_tilt = 0
+    last_t = 0.0
     with out:
         writer = csv.writer(out, lineterminator="\n")
         writer.writerow(REPLAY_COLUMNS + REPLAY_EXTRA_COLUMNS)
-        t_all = log.t_s.tolist()
-        raw_all = log.raw.tolist()
-        acc_all = accel.tolist() if accel is not None else None
         cal_seen: Calibration | None = None
         fixed: list[str] = []
         off = mat = None
-        for i, (x, y, z) in enumerate(raw_all):
-            a = acc_all[i] if acc_all is not None else None
+        for i, t_i, (x, y, z), a in _rows(chunks):
+            last_t = t_i
             try:
                 ok = est.update((x, y, z), a) if a is not None else est.update((x, y, z))
             except InvalidSample as exc:
@@ -325,12 +357,12 @@ def _replay_rows(args, log, est, accel, out, view) -> int:
                 continue
             cal = est.calibration
             if cal is None:
-                writer.writerow((_fmt_t(t_all[i]), est.state.value, "", "", "", "", "", "", "",
+                writer.writerow((_fmt_t(t_i), est.state.value, "", "", "", "", "", "", "",
                                  "", ""))
                 rows += 1
                 if view is not None:
-                    view.log_sample(i, t_all[i], (x, y, z), True, None)
-                    view.log_state(i, t_all[i], est)
+                    view.log_sample(i, t_i, (x, y, z), True, None)
+                    view.log_state(i, t_i, est)
                 continue
             if cal is not cal_seen:
                 cal_seen = cal
@@ -351,22 +383,22 @@ def _replay_rows(args, log, est, accel, out, view) -> int:
             except ValueError:  # zero specific force (free fall): tilt is undefined
                 heading = None
                 no_tilt += 1
-            writer.writerow([_fmt_t(t_all[i]), est.state.value, _fmt(heading), _fmt(cx),
+            writer.writerow([_fmt_t(t_i), est.state.value, _fmt(heading), _fmt(cx),
                              _fmt(cy), _fmt(cz), *fixed])
             rows += 1
             if view is not None:
-                view.log_sample(i, t_all[i], (x, y, z), view.gate(est, (x, y, z)),
+                view.log_sample(i, t_i, (x, y, z), view.gate(est, (x, y, z)),
                                 (cx, cy, cz), heading_deg=heading)
-                view.log_state(i, t_all[i], est)
+                view.log_state(i, t_i, est)
     est.finish()
-    if view is not None and log.samples:
-        view.log_state(log.samples - 1, log.t_s[-1], est, force=True)
+    if view is not None and log.rows_used:
+        view.log_state(log.rows_used - 1, last_t, est, force=True)
     extra = ""
     if rejected:
         extra += f", {rejected} refused by the estimator (no row)"
     if no_tilt:
         extra += f", {no_tilt} rows without heading (zero accelerometer reading)"
-    _err(f"replay: {log.samples} samples read from {log.source} ({_skipped_text(log)}), "
+    _err(f"replay: {log.rows_used} samples read from {log.source} ({_skipped_text(log)}), "
          f"{rows} rows written to {args.output}{extra}")
     _err(f"replay: at end of log: {_counters_text(est)}")
     return EXIT_OK if est.calibration is not None else EXIT_NO_CALIBRATION

@@ -34,7 +34,8 @@ from __future__ import annotations
 import csv
 import math
 import os
-from dataclasses import dataclass
+from collections.abc import Iterator
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -197,6 +198,58 @@ def read_log(path: str | os.PathLike[str]) -> LogData:
         comma-separated, or has no usable row. The message says which and how to fix it.
     """
     src = os.fspath(path)
+    st = LogStats(src)
+    chunks = list(iter_log(src, st))
+    t = np.concatenate([c.t_s for c in chunks])
+    raw = np.concatenate([c.raw for c in chunks])
+    accel = np.concatenate([c.accel for c in chunks]) if st.has_accel else None
+    ordered = {k: st.skipped_by_reason[k] for k in SKIP_REASONS if k in st.skipped_by_reason}
+    return LogData(
+        t_s=t, raw=raw, accel=accel, source=src, rows_total=st.rows_total,
+        rows_skipped=st.rows_skipped, skipped_by_reason=ordered,
+        first_skipped_lines=tuple(st.first_skipped_lines), non_monotonic_t=st.non_monotonic_t,
+        columns=st.columns, time_column=st.time_column,
+    )
+
+
+@dataclass
+class LogStats:
+    """Counters of a streamed read (complete once the chunks are exhausted)."""
+
+    source: str
+    columns: tuple[str, ...] = ()
+    time_column: str = ""
+    has_accel: bool = False
+    rows_total: int = 0
+    rows_used: int = 0
+    skipped_by_reason: dict[str, int] = field(default_factory=dict)
+    first_skipped_lines: list[int] = field(default_factory=list)
+    non_monotonic_t: int = 0
+
+    @property
+    def rows_skipped(self) -> int:
+        return sum(self.skipped_by_reason.values())
+
+
+@dataclass(frozen=True)
+class LogChunk:
+    """Consecutive usable rows: t_s (n,) s, raw (n, 3), accel (n, 3) m/s^2 or None."""
+
+    t_s: np.ndarray
+    raw: np.ndarray
+    accel: np.ndarray | None
+
+
+def iter_log(path: str | os.PathLike[str], stats: LogStats | None = None,
+             chunk_rows: int | None = None) -> Iterator[LogChunk]:
+    """Stream a log in chunks of usable rows (flat memory for logs of any size).
+
+    ``stats`` (optional, filled in as rows are read) holds the counters; the same
+    errors as :func:`read_log` are raised, the "no usable rows" one at the end.
+    """
+    src = os.fspath(path)
+    st = stats if stats is not None else LogStats(src)
+    st.source = src
     try:
         fh = open(src, encoding="utf-8-sig", newline="")
     except FileNotFoundError:
@@ -207,14 +260,19 @@ def read_log(path: str | os.PathLike[str]) -> LogData:
         raise LogFormatError(f"{src}: cannot open log file: {exc.strerror or exc}") from None
     with fh:
         try:
-            return _read(fh, src)
+            for data in _read(fh, src, st, chunk_rows or _CHUNK_ROWS):
+                yield LogChunk(
+                    t_s=np.ascontiguousarray(data[:, 0]),
+                    raw=np.ascontiguousarray(data[:, 1:4]),
+                    accel=np.ascontiguousarray(data[:, 4:7]) if st.has_accel else None,
+                )
         except UnicodeDecodeError as exc:
             raise LogFormatError(f"{src}: not UTF-8 text ({exc.reason})") from None
         except OSError as exc:
             raise LogFormatError(f"{src}: cannot read log file: {exc.strerror or exc}") from None
 
 
-def _read(fh, src: str) -> LogData:
+def _read(fh, src: str, st: LogStats, chunk_rows: int) -> Iterator[np.ndarray]:
     reader = csv.reader(fh)
     header = None
     for row in reader:
@@ -224,16 +282,19 @@ def _read(fh, src: str) -> LogData:
     if header is None:
         raise LogFormatError(f"{src}: empty file (expected a header such as t_s,mx,my,mz)")
     time_column, core, accel_idx = _column_index(header, src, reader.line_num)
+    st.columns = tuple(h.strip() for h in header)
+    st.time_column = time_column
+    st.has_accel = accel_idx is not None
     ncols = len(header)
     width = 4 + (3 if accel_idx else 0)
     wanted = core + (accel_idx or [])
 
-    reasons: dict[str, int] = {}
-    first_lines: list[int] = []
+    reasons = st.skipped_by_reason
+    first_lines = st.first_skipped_lines
     rows_total = 0
     non_monotonic = 0
     last_t = -math.inf
-    chunks: list[np.ndarray] = []
+    used = 0
     buf: list[float] = []
     buf_rows = 0
     isfinite = math.isfinite
@@ -291,35 +352,23 @@ def _read(fh, src: str) -> LogData:
             non_monotonic += 1
         last_t = t
         buf_rows += 1
-        if buf_rows == _CHUNK_ROWS:
-            chunks.append(np.array(buf, dtype=float).reshape(buf_rows, width))
+        if buf_rows == chunk_rows:
+            st.rows_total, st.rows_used, st.non_monotonic_t = rows_total, used + buf_rows, (
+                non_monotonic)
+            used += buf_rows
+            yield np.array(buf, dtype=float).reshape(buf_rows, width)
             buf.clear()
             buf_rows = 0
+    st.rows_total, st.non_monotonic_t = rows_total, non_monotonic
     if buf_rows:
-        chunks.append(np.array(buf, dtype=float).reshape(buf_rows, width))
-
-    rows_skipped = sum(reasons.values())
+        used += buf_rows
+        st.rows_used = used
+        yield np.array(buf, dtype=float).reshape(buf_rows, width)
     if rows_total == 0:
         raise LogFormatError(f"{src}: the header is there but no data rows follow it")
-    if not chunks:
+    if used == 0:
         detail = ", ".join(f"{k}: {v}" for k, v in reasons.items())
         raise LogFormatError(
             f"{src}: no usable rows: all {rows_total} data rows were skipped ({detail}); "
             f"first at lines {', '.join(map(str, first_lines))}"
         )
-    data = chunks[0] if len(chunks) == 1 else np.concatenate(chunks)
-    chunks.clear()
-    ordered = {k: reasons[k] for k in SKIP_REASONS if k in reasons}
-    return LogData(
-        t_s=np.ascontiguousarray(data[:, 0]),
-        raw=np.ascontiguousarray(data[:, 1:4]),
-        accel=np.ascontiguousarray(data[:, 4:7]) if accel_idx is not None else None,
-        source=src,
-        rows_total=rows_total,
-        rows_skipped=rows_skipped,
-        skipped_by_reason=ordered,
-        first_skipped_lines=tuple(first_lines),
-        non_monotonic_t=non_monotonic,
-        columns=tuple(h.strip() for h in header),
-        time_column=time_column,
-    )
