@@ -5,9 +5,7 @@ from __future__ import annotations
 import json
 import os
 import signal
-import subprocess
-import sys
-import textwrap
+import time
 
 import numpy as np
 import pytest
@@ -140,7 +138,7 @@ def test_unwritable_state_dir_keeps_publishing_and_retries(tmp_path):
 
 
 def test_kill_9_during_persistence_leaves_old_or_new(tmp_path):
-    """A child process persists records in a loop; kill -9 at random moments."""
+    """A forked writer persists two records in turn; kill -9 it at 200 random moments."""
     rng = np.random.default_rng(6)
     cals = []
     for seed in range(2):
@@ -150,37 +148,28 @@ def test_kill_9_during_persistence_leaves_old_or_new(tmp_path):
         _feed(p, rec, accel=False)
         cals.append(p.estimator.calibration)
     path = tmp_path / "cal.json"
-    save_calibration(str(path), cals[0])
-    valid = [json.dumps(json.loads(path.read_text()), sort_keys=True)]
-    save_calibration(str(path), cals[1])
-    valid.append(json.dumps(json.loads(path.read_text()), sort_keys=True))
-    script = textwrap.dedent(f"""
-        import sys
-        sys.path.insert(0, {ROOT!r})
-        from magsphere.persistence import load_calibration, save_calibration
-        a = load_calibration({str(path)!r})
-        import json
-        from online.record import from_record
-        b = from_record(json.loads({valid[0]!r}))
-        print("ready", flush=True)
-        i = 0
-        while True:
-            save_calibration({str(path)!r}, (a, b)[i % 2]); i += 1
-    """)
-    for _ in range(25):
-        child = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE)
-        try:
-            assert child.stdout.readline().strip() == b"ready"
-            import time
-            time.sleep(float(rng.uniform(0.0, 0.05)))
-        finally:
-            child.send_signal(signal.SIGKILL)
-            child.wait(timeout=10)
+    valid = []
+    for cal in cals:
+        save_calibration(str(path), cal)
+        valid.append(json.dumps(json.loads(path.read_text()), sort_keys=True))
+    for _ in range(200):
+        pid = os.fork()
+        if pid == 0:  # the writer: alternate the two records until killed
+            try:
+                i = 0
+                while True:
+                    save_calibration(str(path), cals[i % 2])
+                    i += 1
+            finally:
+                os._exit(1)
+        time.sleep(float(rng.uniform(0.0, 0.02)))
+        os.kill(pid, signal.SIGKILL)
+        os.waitpid(pid, 0)
         got = json.dumps(json.loads(path.read_text()), sort_keys=True)
         assert got in valid
         assert load_calibration(str(path)) is not None
     leftovers = [n for n in os.listdir(tmp_path) if n.endswith(".tmp")]
-    assert len(leftovers) <= 25  # temp files of killed writers are at most one each
+    assert len(leftovers) <= 200  # at most one temp file per killed writer, never the record
 
 
 def test_gyro_fusion_rejects_a_magnetic_transient(tmp_path):
