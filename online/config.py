@@ -28,6 +28,9 @@ class EstimatorConfig:
     #: forgetting, directions the data do not excite relax to this prior instead of
     #: winding up. 0 disables the prior.
     prior_weight_samples: float = 2000.0
+    #: ... but never more than this fraction of the memory 1 / (1 - forgetting):
+    #: a heavier prior would hold on to an old offset that drifts slowly.
+    prior_memory_fraction: float = 0.1
     #: Evaluate a candidate fit every this many samples while none is in force ...
     evaluate_every: int = 100
     #: Once a calibration is in force, the next evaluation comes when the
@@ -51,9 +54,11 @@ class EstimatorConfig:
     #: Level-turn detection for the horizontal-plane model: the fraction of the 12
     #: azimuth sectors (about body z) that must hold data ...
     min_azimuth_coverage: float = 0.9
-    #: ... while the field direction's elevation in the body frame stays within
-    #: this band (deg, half width) around its mean.
-    max_plane_elevation_spread_deg: float = 15.0
+    #: ... while the raw samples lie near a plane: their smallest standard
+    #: deviation is at most this fraction of the largest ...
+    max_plane_flatness: float = 0.3
+    #: ... along a direction within this angle (deg) of body z.
+    max_plane_normal_tilt_deg: float = 30.0
     #: Plane model only: the body-z component of the field must vary by at least
     #: this fraction of the field strength (standard deviation), i.e. the vehicle
     #: must roll or pitch a little, or the z offset is not observable.
@@ -140,6 +145,7 @@ class EstimatorConfig:
                 raise ConfigError(f"{f.name}: must be finite, got {value!r}")
         _check(0.0 < self.forgetting_factor <= 1.0, "forgetting_factor", "in (0, 1]", self)
         _check(self.prior_weight_samples >= 0, "prior_weight_samples", ">= 0", self)
+        _check(self.prior_memory_fraction >= 0, "prior_memory_fraction", ">= 0", self)
         for name in (
             "evaluate_every", "evaluate_every_accepted", "block_size", "min_samples",
             "recent_samples", "change_window",
@@ -165,7 +171,7 @@ class EstimatorConfig:
             "max_sample_radius", "static_accel_tolerance", "dip_gate_deg",
             "uncovered_gate_factor", "max_fit_error",
             "outlier_gate", "outlier_sigmas", "outlier_gate_min", "cold_outlier_gate",
-            "max_heading_uncertainty_deg", "max_plane_elevation_spread_deg",
+            "max_heading_uncertainty_deg", "max_plane_flatness", "max_plane_normal_tilt_deg",
         ):
             _check(getattr(self, name) > 0, name, "> 0", self)
         _check(

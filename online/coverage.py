@@ -99,14 +99,3 @@ class CoverageMap:
         per = np.zeros(AZIMUTH_SECTORS)
         np.add.at(per, sector, w)
         return float(np.mean(per >= min_cell))
-
-    def elevation_spread_deg(self, min_cell: float) -> float:
-        """Largest |elevation - weighted mean elevation| (deg) over occupied fine cells."""
-        means, w = self._means()
-        keep = w >= min_cell
-        if not np.any(keep):
-            return 180.0
-        d = means[keep] - self.center
-        elev = np.degrees(np.arctan2(d[:, 2], np.hypot(d[:, 0], d[:, 1])))
-        mean = float(np.average(elev, weights=w[keep]))
-        return float(np.max(np.abs(elev - mean)))

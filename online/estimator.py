@@ -181,6 +181,8 @@ class OnlineCalibrator:
         self._pend_flag = np.zeros(0, dtype=bool)
         self._hist_flag = np.zeros(0, dtype=bool)
         self._recent = np.zeros((cfg.recent_samples, 3))
+        self._recent_acc = np.full((cfg.recent_samples, 3), math.nan)
+        self._recent_pos = np.zeros(cfg.recent_samples, dtype=np.int64)
         self._recent_n = 0
         self._recent_i = 0
         self._coverage: CoverageMap | None = None
@@ -202,6 +204,7 @@ class OnlineCalibrator:
         self.n_bad_accel = 0
         self.n_out_of_range = 0
         self.n_dynamic_accel = 0
+        self.n_purged = 0  # used samples taken back out at the first acceptance
         self.n_evaluations = 0
         self.n_acceptances = 0
         self._next_eval = cfg.evaluate_every
@@ -364,7 +367,10 @@ class OnlineCalibrator:
         w_sqrt = symmetric_sqrt(e.shape)
         pts = e.center + np.linalg.solve(w_sqrt, fibonacci_directions(_PRIOR_DIRECTIONS).T).T
         p = quadric.design((pts - self._x0) / self._scale)
-        weight = self.config.prior_weight_samples / _PRIOR_DIRECTIONS
+        total = self.config.prior_weight_samples
+        if self._lam < 1.0:  # a fraction of the memory, so slow change is still followed
+            total = min(total, self.config.prior_memory_fraction / (1.0 - self._lam))
+        weight = total / _PRIOR_DIRECTIONS
         return weight * (p.T @ p)
 
     def _total_information(self) -> np.ndarray:
@@ -546,7 +552,7 @@ class OnlineCalibrator:
                 self._moments += r.T @ (r * w[good][:, None])
         self.n_used += raw.shape[0]
         self._n_fit += raw.shape[0]
-        self._remember(raw)
+        self._remember(raw, acc, pos)
 
     def _reseed(self) -> bool:
         """Cold start with a bad fit: robust refit of the recent samples, restart Z from it.
@@ -598,14 +604,48 @@ class OnlineCalibrator:
         self.n_reseeds += 1
         return True
 
-    def _remember(self, raw: np.ndarray) -> None:
+    def _remember(self, raw: np.ndarray, acc: np.ndarray | None = None,
+                  pos: np.ndarray | None = None) -> None:
         cap = self._recent.shape[0]
         raw = raw[-cap:]
         n = raw.shape[0]
         idx = (self._recent_i + np.arange(n)) % cap
         self._recent[idx] = raw
+        self._recent_acc[idx] = math.nan if acc is None else acc[-cap:]
+        self._recent_pos[idx] = -1 if pos is None else pos[-cap:]
         self._recent_i = (self._recent_i + n) % cap
         self._recent_n = min(self._recent_n + n, cap)
+
+    def _purge_recent_outliers(self) -> int:
+        """At the first acceptance, take the recent samples the new calibration gates
+        out (spikes that came before anything could be gated) back out of the
+        information: exact in information form. Returns how many were removed."""
+        n = self._recent_n
+        pos = self._recent_pos[:n]
+        flags = self._magnitude_flags(self._recent[:n]) & (pos >= 0)
+        if not np.any(flags):
+            return 0
+        raw, acc, p = self._recent[:n][flags], self._recent_acc[:n][flags], pos[flags]
+        u = (raw - self._x0) / self._scale
+        w = self._lam ** (self._ref_pos - p).astype(float)
+        self._z -= quadric.information(u, w)
+        self._coverage.add(raw, -w)
+        good = np.all(np.isfinite(acc), axis=1)
+        if np.any(good):
+            r = accel_moments.rows(u[good], acc[good])
+            self._moments -= r.T @ (r * w[good][:, None])
+        keep = ~flags
+        k = int(np.count_nonzero(flags))
+        self._recent[: n - k] = self._recent[:n][keep]
+        self._recent_acc[: n - k] = self._recent_acc[:n][keep]
+        self._recent_pos[: n - k] = pos[keep]
+        self._recent_n = n - k
+        self._recent_i = self._recent_n % self._recent.shape[0]
+        self.n_used -= k
+        self._n_fit -= k
+        self.n_outliers += k
+        self.n_purged += k
+        return k
 
     def _recent_samples(self) -> np.ndarray:
         return self._recent[: self._recent_n]
@@ -783,15 +823,34 @@ class OnlineCalibrator:
         models = []
         if coverage >= cfg.min_coverage_ellipsoid or self._z_prior is not None:
             models.append(FitModel.ELLIPSOID)
-        cov = self._coverage
         if (
-            cov.azimuth_coverage(cfg.min_cell_samples) >= cfg.min_azimuth_coverage
-            and cov.elevation_spread_deg(cfg.min_cell_samples) <= cfg.max_plane_elevation_spread_deg
+            self._coverage.azimuth_coverage(cfg.min_cell_samples) >= cfg.min_azimuth_coverage
+            and self._level_turns()
         ):
             models.append(FitModel.PLANE)
         if coverage >= cfg.min_coverage_sphere:
             models.append(FitModel.SPHERE)
         return models
+
+    def _level_turns(self) -> bool:
+        """The samples lie near a plane normal to body z (the vehicle turns level).
+
+        From the second moments of the used samples, so it does not depend on a
+        centre estimate: the smallest standard deviation of the raw samples is at
+        most ``max_plane_flatness`` of the largest, along a direction within
+        ``max_plane_normal_tilt_deg`` of body z.
+        """
+        n, su, s2 = quadric.moments(self._z)
+        if n <= 0:
+            return False
+        mean = su / n
+        w, v = np.linalg.eigh(s2 / n - np.outer(mean, mean))
+        if not w[-1] > 0:
+            return False
+        flat = math.sqrt(max(w[0], 0.0) / w[-1])
+        tilt = math.degrees(math.acos(min(1.0, abs(float(v[2, 0])))))
+        return flat <= self.config.max_plane_flatness and (
+            tilt <= self.config.max_plane_normal_tilt_deg)
 
     def _renormalise(self) -> None:
         """Move the normalisation to the current centre and radius when they drifted."""
@@ -902,6 +961,7 @@ class OnlineCalibrator:
     def _apply(self, d: Decision) -> None:
         self.candidate = d.candidate
         if d.replace_current and d.candidate is not None:
+            first = self.calibration is None or not self._gating
             self.calibration = d.candidate
             self.model = d.model
             self.n_acceptances += 1
@@ -909,6 +969,8 @@ class OnlineCalibrator:
             self._gate_cells = self._covered_cells(d.candidate.offset)
             al = d.candidate.extra.get("alignment") if d.candidate.alignment is not None else None
             self._gate_dip = None if al is None else float(al["dip_deg"])
+            if first:
+                self._purge_recent_outliers()
             if (
                 self._lam < 1.0 and self.config.prior_weight_samples > 0
                 and self.last_coverage >= self.config.min_coverage_ellipsoid

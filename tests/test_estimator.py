@@ -262,14 +262,15 @@ def test_level_drive_plane_model_with_accelerometer():
         assert plain_err.max_deg >= 2.0, (seed, plain_err.max_deg)
 
 
-def test_offset_only_fallback_when_tilt_is_limited():
-    """Full yaw but roll/pitch within +-20 deg: an offset-only fit, good where it was fitted."""
+def test_offset_only_fallback_when_coverage_is_low():
+    """A quarter turn of yaw, roll/pitch within +-28 deg: not an ellipsoid, not a
+    level turn, so an offset-only fit, good where it was fitted."""
     for seed in (9, 10):
         rng = np.random.default_rng(seed)
         n = 2000
         dist = sim.Distortion.random(rng, F_UT, scale_spread=0.05, max_angle_deg=2)
         rec = sim.from_attitude(
-            rng.uniform(-20, 20, n), rng.uniform(-20, 20, n), rng.uniform(0, 360, n), rng,
+            rng.uniform(-28, 28, n), rng.uniform(-28, 28, n), rng.uniform(0, 90, n), rng,
             distortion=dist, noise_rel=0.005,
         )
         est = _run(rec.raw)
@@ -279,7 +280,7 @@ def test_offset_only_fallback_when_tilt_is_limited():
         assert est.last_coverage < EstimatorConfig().min_coverage_ellipsoid
         err = sim.heading_error_deg(cal.offset, cal.matrix, rec)
         assert err.rms_deg < 3.0  # the unmodelled 5 % soft iron, nothing worse
-        assert np.max(np.abs(cal.offset[:2] - dist.offset[:2])) < 0.05 * F_UT
+        assert np.max(np.abs(cal.offset - dist.offset)) < 0.06 * F_UT
 
 
 def test_figure8_is_fitted_as_ellipsoid_not_sphere():
@@ -293,6 +294,18 @@ def test_figure8_is_fitted_as_ellipsoid_not_sphere():
         assert cal.model is FitModel.ELLIPSOID
         assert est.n_outliers + est.n_disturbed < 0.02 * len(rec)
         assert sim.heading_error_deg(cal.offset, cal.matrix, rec).rms_deg < 0.5
+
+
+def test_full_yaw_with_limited_tilt_uses_the_plane_model():
+    """Full yaw, roll/pitch within +-20 deg, no accelerometer: the plane model."""
+    rng = np.random.default_rng(9)
+    n = 2000
+    dist = sim.Distortion.random(rng, F_UT, scale_spread=0.05, max_angle_deg=2)
+    rec = sim.from_attitude(rng.uniform(-20, 20, n), rng.uniform(-20, 20, n),
+                            rng.uniform(0, 360, n), rng, distortion=dist, noise_rel=0.005)
+    cal = _run(rec.raw).calibration
+    assert cal.model is FitModel.PLANE and cal.extra["plane_z_row"] == "nominal"
+    assert sim.heading_error_deg(cal.offset, cal.matrix, rec).rms_deg < 1.0
 
 
 # ---------------------------------------------------------------- robustness
