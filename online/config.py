@@ -38,7 +38,7 @@ class EstimatorConfig:
     #: by ~1/n, so fitting more often only costs time), but no later than
     #: ``evaluate_every_accepted`` samples (change detection runs at each), where
     #: a new candidate is fitted only if the count grew by ``evaluate_growth``.
-    evaluate_every_accepted: int = 1500
+    evaluate_every_accepted: int = 3000
     evaluate_growth: float = 0.1
     #: Samples folded into the information matrix per block (a read always flushes).
     block_size: int = 256

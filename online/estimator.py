@@ -267,8 +267,10 @@ class OnlineCalibrator:
             acc = np.asarray(accel, dtype=float).reshape(-1, 3)
             if acc.shape != raw.shape:
                 raise ValueError(f"accel shape {acc.shape} does not match raw shape {raw.shape}")
-        ok = np.isfinite(raw.sum(axis=1))  # NaN and inf propagate through the sum
-        n_bad = raw.shape[0] - int(np.count_nonzero(ok))
+        n_bad = 0
+        if not np.isfinite(raw).all():
+            ok = np.all(np.isfinite(raw), axis=1)
+            n_bad = raw.shape[0] - int(np.count_nonzero(ok))
         if n_bad:
             self.n_non_finite += n_bad
             raw, acc = raw[ok], acc[ok]
@@ -399,7 +401,11 @@ class OnlineCalibrator:
         if raw.shape[0] == 0:
             return
         cfg = self.config
-        absurd = np.max(np.abs(raw), axis=1) > cfg.max_abs_raw
+        # one full reduction first: the per-row test only when something is off
+        if float(np.abs(raw).max()) > cfg.max_abs_raw:
+            absurd = np.max(np.abs(raw), axis=1) > cfg.max_abs_raw
+        else:
+            absurd = np.zeros(raw.shape[0], dtype=bool)
         if self._x0 is None:
             ok = np.nonzero(~absurd)[0]
             if ok.size:
@@ -408,8 +414,10 @@ class OnlineCalibrator:
                 self._scale = float(np.linalg.norm(first)) or 1.0
                 self._coverage = CoverageMap(self._x0)
         if self._x0 is not None:
-            far = np.max(np.abs(raw - self._x0), axis=1) > cfg.max_sample_radius * self._scale
-            absurd |= far
+            dev = np.abs(raw - self._x0)
+            limit = cfg.max_sample_radius * self._scale
+            if float(dev.max()) > limit:
+                absurd |= np.max(dev, axis=1) > limit
         n_absurd = int(np.count_nonzero(absurd))
         with np.errstate(over="ignore", invalid="ignore"):
             flags = self._outlier_flags(raw, acc) if self._x0 is not None else absurd.copy()
