@@ -87,6 +87,55 @@ def stream(t_all: list, raw_all: list, acc_all: list, view) -> OnlineCalibrator:
     return est
 
 
+def service_rows(rec: sim.Recording, reps: int) -> None:
+    """The service's own pipeline (decode-free: typed frames) with and without the
+    Rerun sink saving to a file, at 1 kHz sample time."""
+    import dataclasses
+
+    from magsphere.service import Frame, Service
+    from magsphere.service_config import ServiceConfig, ServiceSection, VizSection
+    from magsphere.viz_sink import RerunSink
+    from online.types import AccelSample, MagSample
+
+    frames = []
+    for i in range(len(rec)):
+        t = float(rec.t_s[i])
+        frames.append(Frame("accel", "bench", AccelSample(t, i, rec.accel[i])))
+        frames.append(Frame("mag", "bench", MagSample(t, i, rec.raw[i])))
+    tmp = Path(tempfile.mkdtemp(prefix="magsphere_viz_service_"))
+    times: dict[str, list[float]] = {"service": [], "service + Rerun sink": []}
+    for rep in range(reps):
+        for name in (list(times) if rep % 2 == 0 else list(times)[::-1]):
+            cfg = dataclasses.replace(
+                ServiceConfig(), service=ServiceSection(vehicle="bench", state_dir="",
+                                                        field_strength=50.0),
+                viz=VizSection(save=str(tmp / f"s{rep}.rrd")))
+            svc = Service(cfg)
+            sink = None
+            if name != "service":
+                sink = RerunSink(svc, cfg.viz.settings())
+                svc.sinks.append(sink)
+            t0 = time.perf_counter()
+            for f in frames:
+                svc.process(f)
+            if sink is not None:
+                sink.close()
+            times[name].append(time.perf_counter() - t0)
+    for f in tmp.iterdir():
+        f.unlink()
+    tmp.rmdir()
+    n = len(rec)
+    rows = []
+    for name, ts in times.items():
+        rate = [n / t for t in ts]
+        rows.append([name, f"{median(rate):,.0f}", f"{min(rate):,.0f}",
+                     "yes" if min(rate) >= RATE_HZ else "NO"])
+    print(f"### The service pipeline ({n} magnetometer + {n} accelerometer frames, "
+          f"{reps} interleaved repetitions)\n")
+    print(table(["pipeline", "magnetometer samples/s (median)", "min",
+                 "keeps up at 1 kHz"], rows))
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="fewer samples and repetitions")
@@ -158,6 +207,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\nEnd state: {st[0]}, {st[1]} evaluations (the same in every case: the view "
           "only reads the estimator).")
     print(f"Target: >= {RATE_HZ:.0f} samples/s with the view; the table gives the slowdown.")
+    print()
+    service_rows(rec, reps)
     print(f"\nTotal benchmark time {time.perf_counter() - t_start:.1f} s.")
     return 0
 
