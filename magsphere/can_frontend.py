@@ -47,7 +47,9 @@ class CanFrontend:
         self.service.submit(Frame(kind, self.vehicle, sample, None, time.monotonic_ns()))
 
     def _on_bad(self, reason: str, msg) -> None:
-        self.service.drop("bad_can_frame:" + reason.split(":")[0], reason)
+        # "wrong dlc: MagRaw (0x100) has 5 data bytes..." -> bad_can_frame:wrong_dlc
+        self.service.drop("bad_can_frame:" + reason.split(":")[0].strip().replace(" ", "_"),
+                          reason)
 
     # ------------------------------------------------------------------ sink
     def heading(self, vehicle: str, out: HeadingOutput) -> None:

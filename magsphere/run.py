@@ -62,6 +62,12 @@ def main(args: argparse.Namespace) -> int:
 
             front = CanFrontend(service, cfg)
         service.sinks.append(front)
+        viz_sink = None
+        if cfg.viz.enabled:
+            from magsphere.viz_sink import RerunSink
+
+            viz_sink = RerunSink(service, cfg.viz.settings())
+            service.sinks.append(viz_sink)
         front.start()
     except Exception as exc:  # a transport that cannot start: say why, exit 2
         sys.stderr.write(f"magsphere run: cannot start the {cfg.service.transport} "
@@ -75,12 +81,18 @@ def main(args: argparse.Namespace) -> int:
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, stop)
         signal.signal(signal.SIGINT, stop)
-    log.info("magsphere running: vehicle %s, transport %s, state in %s",
-             cfg.service.vehicle, cfg.service.transport, cfg.service.state_dir)
     try:
+        if cfg.service.vehicle != "*":
+            # Warm start now, not on the first frame: the persisted calibration is
+            # published and answers gets from the start.
+            service.vehicle(cfg.service.vehicle)
+        log.info("magsphere running: vehicle %s, transport %s, state in %s",
+                 cfg.service.vehicle, cfg.service.transport, cfg.service.state_dir)
         service.run(args.duration)
     finally:
         front.close()
+        if viz_sink is not None:
+            viz_sink.close()
         st = service.status()
         log.info("stopped: received %d, used %d, dropped %s", st["received"], st["used"],
                  st["dropped"])

@@ -10,14 +10,14 @@ calibration is persisted and the sessions are closed.
 
 from __future__ import annotations
 
+import collections
 import logging
 import math
 import queue
 import threading
 import time
 from collections import Counter
-from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 
@@ -37,10 +37,56 @@ log = logging.getLogger(__name__)
 
 KINDS = ("mag", "accel", "gyro")
 
+#: An accelerometer stream with no frame for this long (s, wall clock) is taken
+#: as stopped: raw samples are no longer held for it.
+ACCEL_STREAM_TIMEOUT_S = 0.5
+#: Most raw samples held per vehicle (the oldest are used beyond it).
+MAX_HELD = 1000
+#: Most accelerometer (and gyro) samples kept ahead of a vehicle's raw stream.
+MAX_AHEAD = 2000
 
-@dataclass(frozen=True, slots=True)
-class Frame:
-    """One item on the queue: a payload (Zenoh) or an already decoded sample (CAN)."""
+#: Time (s) one call of Service.periodic may spend on status messages and writes
+#: before it lets the queued frames through (at least one vehicle per call).
+PERIODIC_BUDGET_S = 0.001
+
+# Why a payload could not be decoded: (substring of the WireError text, reason).
+# The dropped counter is ``bad_<kind>_frame:<reason>``; the first match wins.
+_WIRE_REASONS: tuple[tuple[str, str], ...] = (
+    ("too large", "too_large"),
+    ("too short", "wrong_size"),
+    ("wrong size", "wrong_size"),
+    ("unsupported wire version", "bad_version"),
+    ("bad magic", "bad_format"),
+    ("cannot tell the form", "bad_format"),
+    ("wrong kind", "wrong_kind"),
+    ("unknown frame kind", "wrong_kind"),
+    ("not finite", "not_finite"),
+    ("non-finite", "not_finite"),
+    ("is out of range", "not_finite"),
+    ("missing key", "missing_key"),
+    ("invalid JSON", "bad_json"),
+    ("not valid UTF-8", "bad_json"),
+    ("expected a JSON object", "bad_json"),
+    ("duplicate key", "bad_json"),
+    ("must be", "bad_value"),
+)
+
+
+def wire_reason(exc: Exception) -> str:
+    """Short reason of a decoding failure (e.g. "wrong_size", "bad_json")."""
+    text = str(exc)
+    for needle, reason in _WIRE_REASONS:
+        if needle in text:
+            return reason
+    return "invalid"
+
+
+class Frame(NamedTuple):
+    """One item on the queue: a payload (Zenoh) or an already decoded sample (CAN).
+
+    A named tuple: built on a transport thread for every frame, so it must be cheap
+    (half the cost of a frozen dataclass).
+    """
 
     kind: str
     vehicle: str
@@ -66,7 +112,10 @@ class Service:
         self.sinks: list[Sink] = list(sinks or [])
         self.declination_deg = declination_deg
         self.vehicles: dict[str, VehiclePipeline] = {}
-        self.queue: queue.Queue[Frame] = queue.Queue(maxsize=cfg.service.queue_size)
+        # SimpleQueue (C, no Condition objects: a put/get pair costs 0.1 us, not 1.3 us);
+        # the bound is kept by submit().
+        self.queue: queue.SimpleQueue[Frame] = queue.SimpleQueue()
+        self._queue_size = cfg.service.queue_size
         self.counters: Counter[str] = Counter()
         self.dropped: Counter[str] = Counter()
         self._lock = threading.Lock()
@@ -75,24 +124,34 @@ class Service:
         self._mount_identity = bool(np.allclose(self._mount, np.eye(3)))
         self._imu_identity = bool(np.allclose(self._imu_mount, np.eye(3)))
         self._last_status = time.monotonic()
+        self._status_round: collections.deque[str] = collections.deque()
+        self._window = cfg.service.reorder_window_s
+        # vehicle -> [arrival (monotonic s) of the last accel frame, newest accel t_s,
+        #             accel period (s of sample time) or None]
+        self._accel_streams: dict[str, list] = {}
+        # vehicle -> raw samples waiting for their accelerometer sample: (deadline, sample)
+        self._held: dict[str, collections.deque[tuple[float, MagSample]]] = {}
+        self._release_at = math.inf
+        # (vehicle, "accel" | "gyro") -> samples ahead of the raw stream, arrival order
+        self._ahead: dict[tuple[str, str], collections.deque] = {}
+        self._first_mag: dict[str, float] = {}  # vehicle -> arrival of its first raw frame
+        self._expect_accel = cfg.zenoh.accel if cfg.service.transport == "zenoh" else True
         self._t_start = time.monotonic()
         self.stop_event = threading.Event()
 
     # -------------------------------------------------------------- intake
     def submit(self, frame: Frame) -> None:
         """Thread-safe: queue a frame; when full, drop the oldest (counted)."""
+        q = self.queue
         with self._lock:
             self.counters["received"] += 1
-            while True:
+            while q.qsize() >= self._queue_size:
                 try:
-                    self.queue.put_nowait(frame)
-                    return
-                except queue.Full:
-                    try:
-                        self.queue.get_nowait()
-                        self.dropped["queue_full"] += 1
-                    except queue.Empty:
-                        pass
+                    q.get_nowait()
+                except queue.Empty:  # the main thread took it meanwhile
+                    break
+                self.dropped["queue_full"] += 1
+            q.put_nowait(frame)
 
     def drop(self, reason: str, detail: str = "") -> None:
         """Count a frame dropped before it reached the queue (transport-level)."""
@@ -101,6 +160,11 @@ class Service:
             self.dropped[reason] += 1
         if detail:
             log.debug("dropped frame (%s): %s", reason, detail)
+
+    def _dropped(self, reason: str) -> None:
+        # transport threads update the same Counter (queue_full, bad_key, ...)
+        with self._lock:
+            self.dropped[reason] += 1
 
     # ----------------------------------------------------------- processing
     def vehicle(self, vehicle_id: str) -> VehiclePipeline | None:
@@ -131,53 +195,189 @@ class Service:
         return wire.decode_payload(f.kind, f.payload, f.encoding)
 
     def process(self, f: Frame) -> HeadingOutput | None:
-        """Handle one frame; bad frames are counted and dropped, never raised."""
+        """Handle one frame; bad frames are counted and dropped, never raised.
+
+        Returns the heading output of a raw sample used now; None for other frames
+        and for a raw sample held for its accelerometer sample (its output goes to
+        the sinks when it is used, see reorder_window_s).
+        """
         try:
             sample = self._decode(f)
         except wire.WireError as exc:
-            self.dropped[f"bad_{f.kind}_frame"] += 1
+            self._dropped(f"bad_{f.kind}_frame:{wire_reason(exc)}")
             log.debug("bad %s frame from %s: %s", f.kind, f.vehicle, exc)
             return None
-        p = self.vehicle(f.vehicle)
-        if p is None:
-            self.dropped["too_many_vehicles"] += 1
-            return None
         try:
-            return self._dispatch(p, f.vehicle, sample)
+            p = self.vehicle(f.vehicle)
+            if p is None:
+                self._dropped("too_many_vehicles")
+                return None
+            arrived = f.received_ns * 1e-9 if f.received_ns else time.monotonic()
+            return self._dispatch(p, f.vehicle, sample, arrived)
         except InvalidSample as exc:
-            self.dropped[f"invalid_{f.kind}"] += 1
+            self._dropped(f"invalid_{f.kind}")
             log.debug("invalid %s sample: %s", f.kind, exc)
         except Exception:  # a bug must not stop a vehicle's service: count and go on
-            self.dropped["internal_error"] += 1
+            self._dropped("internal_error")
             log.exception("internal error on a %s frame of %s", f.kind, f.vehicle)
         return None
 
-    def _dispatch(self, p: VehiclePipeline, vehicle: str, s: Any) -> HeadingOutput | None:
+    def _dispatch(self, p: VehiclePipeline, vehicle: str, s: Any,
+                  arrived: float) -> HeadingOutput | None:
         if isinstance(s, MagSample):
             if not self._mount_identity:
                 s = MagSample(s.t_s, s.seq, tuple(self._mount @ np.asarray(s.field)), s.sensor_id)
-            out = p.on_mag(s)
-            self.counters["used"] += 1
-            for sink in self.sinks:
-                _safe(sink.heading, vehicle, out)
-            cal = p.calibration_changed()
-            if cal is not None:
-                p.persist_if_due()
-                for sink in self.sinks:
-                    _safe(sink.calibration, vehicle, cal)
-            return out
+            if self._window > 0 and self._must_wait(vehicle, s, arrived):
+                self._hold(vehicle, s)
+                return None
+            return self._use_mag(p, vehicle, s)
         if isinstance(s, AccelSample):
             if not self._imu_identity:
                 s = AccelSample(s.t_s, s.seq, tuple(self._imu_mount @ np.asarray(s.accel)),
                                 s.sensor_id)
-            p.on_accel(s)
-        elif isinstance(s, GyroSample):
+            self._ahead_in(p, vehicle, "accel", s)
+            self.counters["used"] += 1
+            self._accel_arrived(vehicle, s, arrived)
+            return None
+        if isinstance(s, GyroSample):
             if not self._imu_identity:
                 s = GyroSample(s.t_s, s.seq, tuple(self._imu_mount @ np.asarray(s.gyro)),
                                s.sensor_id)
-            p.on_gyro(s)
+            self._ahead_in(p, vehicle, "gyro", s)
         self.counters["used"] += 1
         return None
+
+    def _use_mag(self, p: VehiclePipeline, vehicle: str, s: MagSample) -> HeadingOutput:
+        self._catch_up(p, vehicle, s.t_s)
+        out = p.on_mag(s)
+        self.counters["used"] += 1
+        for sink in self.sinks:
+            _safe(sink.heading, vehicle, out)
+        cal = p.calibration_changed()
+        if cal is not None:
+            p.persist_if_due()
+            for sink in self.sinks:
+                _safe(sink.calibration, vehicle, cal)
+        return out
+
+    # --------------------------------------------------------- stream order
+    # Zenoh delivers each subscription on its own thread, so a raw sample and the
+    # accelerometer sample of the same instant (published just before it) reach the
+    # queue in either order, and in a burst one stream can run many samples ahead.
+    # A raw sample is therefore held (at most service.reorder_window_s) while the
+    # accelerometer sample not newer than it is still expected: the accelerometer
+    # stream is live and its next sample (last t + its period) would not be newer.
+    # "Live" compares arrival times (Frame.received_ns, monotonic), which a stall of
+    # this thread (a fit, a disk write) does not distort.
+    # The other way round, an accelerometer (or gyro) stream running seconds of
+    # sample time ahead would push the samples the raw ones need out of the
+    # pipeline's history: they are kept here and handed over as the raw stream
+    # reaches their time.
+    def _ahead_in(self, p: VehiclePipeline, vehicle: str, kind: str, s: Any) -> None:
+        buf = self._ahead.get((vehicle, kind))
+        if buf is None:
+            buf = self._ahead[(vehicle, kind)] = collections.deque()
+        buf.append(s)
+        if len(buf) > MAX_AHEAD:  # no raw stream to catch up with: bounded
+            self._feed(p, kind, buf.popleft())
+
+    def _catch_up(self, p: VehiclePipeline, vehicle: str, t_s: float) -> None:
+        """Hand the accelerometer and gyro samples not newer than t_s to the pipeline."""
+        for kind in ("accel", "gyro"):
+            buf = self._ahead.get((vehicle, kind))
+            while buf and buf[0].t_s <= t_s:
+                self._feed(p, kind, buf.popleft())
+
+    @staticmethod
+    def _feed(p: VehiclePipeline, kind: str, s: Any) -> None:
+        if kind == "accel":
+            p.on_accel(s)
+        else:
+            p.on_gyro(s)
+
+    def _must_wait(self, vehicle: str, s: MagSample, arrived: float) -> bool:
+        if self._held.get(vehicle):
+            return True  # keep the order behind samples already held
+        a = self._accel_streams.get(vehicle)
+        if a is None:
+            # None yet: during the vehicle's first ACCEL_STREAM_TIMEOUT_S, one may come
+            # (its first sample can be overtaken too); after that, there is none
+            if not self._expect_accel:
+                return False
+            first = self._first_mag.setdefault(vehicle, arrived)
+            return arrived - first <= ACCEL_STREAM_TIMEOUT_S
+        wall, t_last, period = a
+        if arrived - wall > ACCEL_STREAM_TIMEOUT_S:
+            return False  # the stream stopped
+        if period is None:  # one accelerometer sample so far
+            return t_last < s.t_s
+        return t_last + 0.9 * period <= s.t_s
+
+    def _hold(self, vehicle: str, s: MagSample) -> None:
+        held = self._held.setdefault(vehicle, collections.deque())
+        deadline = time.monotonic() + self._window
+        held.append((deadline, s))
+        self._release_at = min(self._release_at, deadline)
+        self.counters["mag_held"] += 1
+        if len(held) > MAX_HELD:
+            self._release(vehicle, len(held) - MAX_HELD, "mag_hold_overflow")
+
+    def _accel_arrived(self, vehicle: str, s: AccelSample, arrived: float) -> None:
+        a = self._accel_streams.get(vehicle)
+        now = arrived
+        if a is None:
+            self._accel_streams[vehicle] = [now, s.t_s, None]
+        else:
+            dt = s.t_s - a[1]
+            if dt > 0:
+                a[2] = dt if a[2] is None else 0.9 * a[2] + 0.1 * dt
+                a[1] = s.t_s
+            a[0] = max(a[0], now)
+        held = self._held.get(vehicle)
+        if held:
+            n = 0
+            for _, m in held:
+                if m.t_s > s.t_s:
+                    break
+                n += 1
+            if n:
+                self._release(vehicle, n, None)
+
+    def _release(self, vehicle: str, n: int, counter: str | None) -> None:
+        """Use the first n held raw samples of a vehicle, in order."""
+        held = self._held[vehicle]
+        p = self.vehicles.get(vehicle)
+        for _ in range(min(n, len(held))):
+            _, m = held.popleft()
+            if counter is not None:
+                self.counters[counter] += 1
+            if p is None:
+                continue
+            try:
+                self._use_mag(p, vehicle, m)
+            except InvalidSample as exc:
+                self._dropped("invalid_mag")
+                log.debug("invalid mag sample: %s", exc)
+            except Exception:  # as in process(): count and go on
+                self._dropped("internal_error")
+                log.exception("internal error on a held mag sample of %s", vehicle)
+
+    def release_due(self, now: float | None = None) -> None:
+        """Use the held raw samples whose wait is over (all of them with now=inf)."""
+        now = time.monotonic() if now is None else now
+        if now < self._release_at:
+            return
+        nxt = math.inf
+        for vehicle, held in self._held.items():
+            n = 0
+            for deadline, _ in held:
+                if deadline > now:
+                    nxt = min(nxt, deadline)
+                    break
+                n += 1
+            if n:
+                self._release(vehicle, n, "mag_hold_timeouts")
+        self._release_at = nxt
 
     def _announce(self, vehicle: str, p: VehiclePipeline) -> None:
         cal = p.calibration_changed()
@@ -189,35 +389,58 @@ class Service:
     def status(self, vehicle: str | None = None) -> dict:
         """Process-level counters, plus the vehicle's when given."""
         up = time.monotonic() - self._t_start
+        with self._lock:
+            received = self.counters["received"]
+            dropped = dict(self.dropped)
         d: dict[str, Any] = {
             "uptime_s": up,
             "vehicles": len(self.vehicles),
-            "received": self.counters["received"],
+            "received": received,
             "used": self.counters["used"],
-            "dropped": dict(self.dropped),
-            "dropped_total": sum(self.dropped.values()),
+            "dropped": dropped,
+            "dropped_total": sum(dropped.values()),
             "queue_depth": self.queue.qsize(),
-            "rate_hz": self.counters["received"] / up if up > 0 else 0.0,
+            # raw samples that waited for their accelerometer sample (reorder_window_s),
+            # those whose wait ran out, and those waiting now
+            "mag_held": self.counters["mag_held"],
+            "mag_hold_timeouts": self.counters["mag_hold_timeouts"],
+            "mag_waiting": sum(len(h) for h in self._held.values()),
+            "rate_hz": received / up if up > 0 else 0.0,
         }
         if vehicle is not None and vehicle in self.vehicles:
             d["vehicle"] = self.vehicles[vehicle].status()
         return d
 
     def periodic(self) -> None:
-        """Status messages and deferred persistence, at most every status_period_s."""
+        """Status messages and deferred persistence, once per vehicle every status_period_s.
+
+        A round starts every status_period_s (and logs a summary); its vehicles are
+        then served a few at a time, within about PERIODIC_BUDGET_S per call, so a
+        fleet's status messages and calibration writes do not stall the frames
+        queued behind them (300 vehicles take tens of ms in one go).
+        """
         now = time.monotonic()
-        if now - self._last_status < self.cfg.service.status_period_s:
+        if now - self._last_status >= self.cfg.service.status_period_s:
+            self._last_status = now
+            pending = set(self._status_round)  # left over from the last round (rare)
+            self._status_round.extend(v for v in self.vehicles if v not in pending)
+            total = self.status()
+            log.info("status: %d vehicles, received %d, used %d, dropped %d %s, %.0f frames/s",
+                     total["vehicles"], total["received"], total["used"],
+                     total["dropped_total"], total["dropped"] or "", total["rate_hz"])
+        if not self._status_round:
             return
-        self._last_status = now
-        for vid, p in self.vehicles.items():
-            p.persist_if_due()
-            st = self.status(vid)
-            for sink in self.sinks:
-                _safe(sink.status, vid, st)
-        total = self.status()
-        log.info("status: %d vehicles, received %d, used %d, dropped %d %s, %.0f frames/s",
-                 total["vehicles"], total["received"], total["used"], total["dropped_total"],
-                 total["dropped"] or "", total["rate_hz"])
+        deadline = time.perf_counter() + PERIODIC_BUDGET_S
+        while self._status_round:
+            vid = self._status_round.popleft()
+            p = self.vehicles.get(vid)
+            if p is not None:
+                p.persist_if_due()
+                st = self.status(vid)
+                for sink in self.sinks:
+                    _safe(sink.status, vid, st)
+            if time.perf_counter() >= deadline:
+                break
 
     def run(self, duration_s: float | None = None) -> None:
         """Process frames until stop_event is set (or duration_s passed)."""
@@ -225,9 +448,13 @@ class Service:
         while not self.stop_event.is_set():
             if deadline is not None and time.monotonic() >= deadline:
                 break
+            timeout = 0.002 if self._status_round else 0.05
+            if self._release_at < math.inf:
+                timeout = min(timeout, max(0.0, self._release_at - time.monotonic()))
             try:
-                f = self.queue.get(timeout=0.05)
+                f = self.queue.get(timeout=timeout)
             except queue.Empty:
+                self.release_due()
                 self.periodic()
                 continue
             self.process(f)
@@ -238,11 +465,17 @@ class Service:
                 except queue.Empty:
                     break
                 self.process(f)
+            self.release_due()
             self.periodic()
         self.shutdown()
 
     def shutdown(self) -> None:
-        """Persist every vehicle's calibration in force."""
+        """Use the raw samples still held, then persist every vehicle's calibration."""
+        self.release_due(math.inf)
+        for (vehicle, kind), buf in self._ahead.items():
+            p = self.vehicles.get(vehicle)
+            while buf and p is not None:
+                self._feed(p, kind, buf.popleft())
         for p in self.vehicles.values():
             p.persist_if_due()
 

@@ -65,6 +65,10 @@ class ServiceSection:
     max_vehicles: int = 1000
     #: Fuse a gyro stream with the magnetic heading (Kalman filter, table [gyro]).
     gyro_fusion: bool = False
+    #: Longest wait (s) of a raw sample for the accelerometer sample of its time when
+    #: the streams arrive out of order (Zenoh delivers each key on its own thread);
+    #: 0 = never wait (the latest accelerometer sample already in is used).
+    reorder_window_s: float = 0.25
 
     def __post_init__(self) -> None:
         bad = any(c in self.vehicle for c in "/?#$ ") or (
@@ -79,6 +83,9 @@ class ServiceSection:
             raise ConfigError(f"service.field_strength: must be >= 0, got {self.field_strength!r}")
         _positive("service.status_period_s", self.status_period_s)
         _positive("service.pair_max_gap_s", self.pair_max_gap_s)
+        if not (math.isfinite(self.reorder_window_s) and 0 <= self.reorder_window_s <= 1.0):
+            raise ConfigError(f"service.reorder_window_s: must be in [0, 1] s, got "
+                              f"{self.reorder_window_s!r}")
         for name in ("queue_size", "max_vehicles"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"service.{name}: must be >= 1, got {getattr(self, name)!r}")
@@ -192,6 +199,50 @@ class CanSection:
 
 
 @dataclass(frozen=True)
+class VizSection:
+    """``[viz]``: live Rerun view per vehicle (none by default).
+
+    Servers bind 127.0.0.1 only.
+    """
+
+    #: Save to this .rrd file ("" = no file).
+    save: str = ""
+    #: Stream to a running viewer or recorder, e.g. rerun+http://127.0.0.1:9876/proxy.
+    connect: str = ""
+    #: Serve the recording over gRPC on this loopback port (0 = no).
+    serve_grpc_port: int = 0
+    #: Start a local viewer (needs a display).
+    spawn: bool = False
+    #: The ellipsoid and time series at most this often (Hz of sample time).
+    ellipsoid_rate_hz: float = 5.0
+    #: Every n-th sample's points are logged (outliers always).
+    point_decimation: int = 10
+
+    @property
+    def enabled(self) -> bool:
+        return bool(self.save or self.connect or self.serve_grpc_port or self.spawn)
+
+    def settings(self):
+        """The viz package's settings (imported only when the view is enabled)."""
+        from viz.settings import VizSettings
+
+        return VizSettings(save=self.save or None, connect=self.connect or None,
+                           serve_grpc_port=self.serve_grpc_port or None, spawn=self.spawn,
+                           ellipsoid_rate_hz=self.ellipsoid_rate_hz,
+                           point_decimation=self.point_decimation)
+
+    def __post_init__(self) -> None:
+        _positive("viz.ellipsoid_rate_hz", self.ellipsoid_rate_hz)
+        if self.point_decimation < 1:
+            raise ConfigError(f"viz.point_decimation: must be >= 1, got {self.point_decimation!r}")
+        if not 0 <= self.serve_grpc_port < 65536:
+            raise ConfigError(f"viz.serve_grpc_port: not a port: {self.serve_grpc_port!r}")
+        if self.connect and not self.connect.startswith(("rerun+http://", "rerun+https://",
+                                                         "rerun://")):
+            raise ConfigError(f"viz.connect: not a Rerun URL: {self.connect!r}")
+
+
+@dataclass(frozen=True)
 class ServiceConfig:
     """The whole configuration of ``magsphere run``."""
 
@@ -201,6 +252,7 @@ class ServiceConfig:
     can: CanSection = field(default_factory=CanSection)
     gyro: HeadingFilterConfig = field(default_factory=HeadingFilterConfig)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+    viz: VizSection = field(default_factory=VizSection)
 
 
 def _one_of(name: str, value: str, allowed: tuple[str, ...]) -> None:

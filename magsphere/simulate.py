@@ -47,10 +47,15 @@ def body_rates(rec: sim.Recording) -> np.ndarray:
 
 
 def make_drive(scenario: str, samples: int, seed: int, rate_hz: float = 50.0,
-               noise_rel: float = 0.005) -> Drive:
-    """The scenario's recording: a random (seeded) soft and hard iron distortion."""
+               noise_rel: float = 0.005, max_angle_deg: float = 5.0) -> Drive:
+    """The scenario's recording: a random (seeded) soft and hard iron distortion.
+
+    ``max_angle_deg`` bounds the distortion's non-orthogonality and misalignment
+    angles (see :meth:`magsphere.simulation.Distortion.random`); 0 gives a
+    distortion without rotation (per-axis scale factors and offsets only).
+    """
     rng = np.random.default_rng(seed)
-    dist = sim.Distortion.random(rng, FIELD_UT, scale_spread=0.2, max_angle_deg=5.0)
+    dist = sim.Distortion.random(rng, FIELD_UT, scale_spread=0.2, max_angle_deg=max_angle_deg)
     kw = dict(distortion=dist, noise_rel=noise_rel, rate_hz=rate_hz)
     first = max(samples // 3, 1)
     parts = {
@@ -128,6 +133,9 @@ def _publish_zenoh(args: argparse.Namespace, drive: Drive, out=sys.stdout) -> in
                              connect=tuple(args.connect or ("tcp/127.0.0.1:7447",)))
     watch = HeadingWatch(drive)
     enc = args.encoding
+    # As fast as possible (--speed 0) is a replay: nothing may be dropped, so puts
+    # block under congestion. Paced like a sensor, stale frames are dropped instead.
+    block = args.speed <= 0
     with ZenohLink(settings) as link:
         pubs = {}
         for v in vehicles:
@@ -135,7 +143,8 @@ def _publish_zenoh(args: argparse.Namespace, drive: Drive, out=sys.stdout) -> in
                 MagSample(0.0, 0, (0.0, 0.0, 0.0)), enc)[1] if name == "mag" else
                 wire.encode_payload(AccelSample(0.0, 0, (0.0, 0.0, 0.0)), enc)[1]
                 if name == "accel" else
-                wire.encode_payload(GyroSample(0.0, 0, (0.0, 0.0, 0.0)), enc)[1])
+                wire.encode_payload(GyroSample(0.0, 0, (0.0, 0.0, 0.0)), enc)[1],
+                reliable_block=block)
                 for name, t in (("mag", keys.raw), ("accel", keys.accel), ("gyro", keys.gyro))}
         if args.watch:
             def on_heading(key, payload, encoding, attachment):
@@ -240,6 +249,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--gyro", action="store_true", help="also publish gyro frames")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--noise", type=float, default=0.005, help="noise, fraction of the field")
+    p.add_argument("--max-angle-deg", type=float, default=5.0, metavar="DEG",
+                   help="largest non-orthogonality/misalignment angle of the simulated "
+                        "distortion (default 5; 0 = scale factors and offsets only, no rotation)")
     p.add_argument("--watch", action="store_true",
                    help="subscribe to the heading and print its error against the truth")
     p.add_argument("--wait-s", type=float, default=10.0,
@@ -253,7 +265,12 @@ def main(args: argparse.Namespace) -> int:
     if args.samples < 1 or args.vehicles < 1:
         sys.stderr.write("magsphere simulate: --samples and --vehicles must be >= 1\n")
         return 2
-    drive = make_drive(args.scenario, args.samples, args.seed, args.rate_hz, args.noise)
+    max_angle = getattr(args, "max_angle_deg", 5.0)  # demo builds its own Namespace
+    if not 0 <= max_angle < 45:
+        sys.stderr.write("magsphere simulate: --max-angle-deg must be in [0, 45)\n")
+        return 2
+    drive = make_drive(args.scenario, args.samples, args.seed, args.rate_hz, args.noise,
+                       max_angle)
     if args.can_log:
         return _write_can_log(args, drive)
     return _publish_zenoh(args, drive)

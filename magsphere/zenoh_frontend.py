@@ -15,6 +15,16 @@ from transport.zenoh_io import ZenohLink, ZenohSettings, key_for, vehicle_from_k
 
 log = logging.getLogger(__name__)
 
+#: How long (s) the compensated-field publisher's "is anyone subscribed" answer is
+#: reused before Zenoh is asked again. The compensated payload is encoded and put
+#: only while a subscriber matches (it costs 10 to 40 us per sample otherwise
+#: wasted); a subscriber that appears is served within this delay. Asking costs 1
+#: to 20 us (more under GIL contention), so it is not asked per sample.
+MATCHING_RECHECK_S = 0.5
+
+
+_HEADING_BINARY = wire.binary_encoding("heading")
+
 
 def zenoh_settings(cfg: ServiceConfig) -> ZenohSettings:
     z = cfg.zenoh
@@ -44,6 +54,8 @@ class ZenohFrontend:
         self.keys = cfg.zenoh.keys
         self.fleet = cfg.service.vehicle == "*"
         self._pubs: dict[tuple[str, str], object] = {}
+        # vehicle -> [compensated publisher, matching, monotonic time of the next check]
+        self._outs: dict[str, list] = {}
         self._tokens: dict[str, object] = {}
         self._records: dict[str, bytes] = {}
         self._lock = threading.Lock()
@@ -73,9 +85,19 @@ class ZenohFrontend:
     def _on_frame(self, kind: str, template: str):
         submit, drop = self.service.submit, self.service.drop
         fleet, vehicle = self.fleet, self.cfg.service.vehicle
+        vehicles: dict[str, str | None] = {}  # fleet: key -> vehicle id (no regex per frame)
+        limit = 4 * self.cfg.service.max_vehicles
 
         def callback(key: str, payload: bytes, encoding: str | None, attachment) -> None:
-            vid = vehicle_from_key(key, template) if fleet else vehicle
+            if fleet:
+                vid = vehicles.get(key, "")
+                if vid == "":
+                    vid = vehicle_from_key(key, template)
+                    if len(vehicles) >= limit:
+                        vehicles.clear()
+                    vehicles[key] = vid
+            else:
+                vid = vehicle
             if vid is None:
                 drop("bad_key", key)
                 return
@@ -106,15 +128,31 @@ class ZenohFrontend:
                 self._alive(vehicle)
         return pub
 
+    def _compensated_out(self, vehicle: str, encoding: str, now: float):
+        """The compensated-field publisher, or None while nobody subscribes to it."""
+        entry = self._outs.get(vehicle)
+        if entry is None:
+            pub = self._pub(vehicle, "compensated", self.keys.compensated, encoding)
+            entry = self._outs[vehicle] = [pub, pub.matching, now + MATCHING_RECHECK_S]
+        elif now >= entry[2]:
+            entry[1] = entry[0].matching
+            entry[2] = now + MATCHING_RECHECK_S
+        return entry[0] if entry[1] else None
+
     # ------------------------------------------------------------------ sink
     def heading(self, vehicle: str, out: HeadingOutput) -> None:
-        payload, enc = wire.encode_payload(out, self.encoding)
-        self._pub(vehicle, "heading", self.keys.heading, enc).put(payload)
+        enc = wire.ENCODING_JSON if self.encoding == "json" else _HEADING_BINARY
+        head = self._pub(vehicle, "heading", self.keys.heading, enc)
+        comp = self._compensated_out(vehicle, enc, time.monotonic())
         if self.encoding == "json":
-            self._pub(vehicle, "compensated", self.keys.compensated, enc).put(
-                compensated_json(out))
-        else:
-            self._pub(vehicle, "compensated", self.keys.compensated, enc).put(payload)
+            head.put(wire.heading_to_json(out))
+            if comp is not None:
+                comp.put(compensated_json(out))
+        else:  # the binary heading frame carries the compensated field too
+            payload = wire.encode_heading(out)
+            head.put(payload)
+            if comp is not None:
+                comp.put(payload)
 
     def calibration(self, vehicle: str, cal: Calibration) -> None:
         payload = wire.calibration_to_json(cal)

@@ -1,0 +1,610 @@
+"""End-to-end speed of ``magsphere run`` over Zenoh on loopback (two processes).
+
+Prints Markdown tables:
+
+a. **latency**: raw frame published -> heading received, the service in a child
+   process, publisher and subscriber in this process, paced at 500 Hz (raw +
+   accelerometer frame per sample), after LATENCY_WARMUP samples sent in a burst
+   (past the estimator's start-up evaluation cadence). Baseline, measured in the
+   same run: a bare Zenoh echo child (``--echo-child``) that republishes each raw
+   payload unchanged on another key, through the same ZenohLink settings.
+   p50/p99/max;
+b. **throughput**: N raw frames published as fast as possible (CongestionControl
+   BLOCK on the publisher), headings counted as they arrive; the service's own
+   counters (status message) say what it dropped and why;
+c. **fleet**: fleet mode (``--vehicle '*'``), K vehicles at 50 Hz each, the K
+   frames of every 20 ms period spread evenly over it, published by a child
+   process (``--publisher-child``; one Python process publishing and receiving
+   10 000+ frames/s is itself the bottleneck); received fraction and latency per
+   K, measured after 0.5 s in which the K vehicles join (their pipelines are
+   created on their first frames: "join max ms" is the worst latency of that
+   phase).
+
+Every vehicle starts warm (a calibration record in the state folder, fitted
+offline on the same simulated distortion), so the service runs in the accepted
+state, where it spends its life. Both processes share the machine's cores: the
+benchmark process (Python publisher and subscriber) is part of what is measured
+against, so the achieved send rate is printed too. Targets (issue): p99 < 2 ms,
+>= 20 000 frames/s, >= 200 vehicles at 50 Hz. Nothing is asserted.
+
+Loopback only (tcp/127.0.0.1, ports 17550-17599, multicast scouting off).
+Run from the repository root: ``python -m benchmarks.service [--quick]``.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import sys
+
+_NUMPY_WAS_IMPORTED = "numpy" in sys.modules
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[_var] = "1"  # before numpy is imported (the service child inherits it)
+
+import argparse  # noqa: E402
+import ast  # noqa: E402
+import contextlib  # noqa: E402
+import json  # noqa: E402
+import signal  # noqa: E402
+import struct  # noqa: E402
+import subprocess  # noqa: E402
+import tempfile  # noqa: E402
+import threading  # noqa: E402
+import time  # noqa: E402
+from collections.abc import Iterator  # noqa: E402
+from dataclasses import dataclass, field  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+import zenoh  # noqa: E402
+
+from benchmarks._common import fmt, machine_line, pinning_warning, table  # noqa: E402
+from magsphere import simulate  # noqa: E402
+from magsphere.persistence import save_calibration  # noqa: E402
+from online import OnlineCalibrator  # noqa: E402
+from online.types import AccelSample, Calibration, MagSample  # noqa: E402
+from transport import wire  # noqa: E402
+from transport.zenoh_io import ZenohLink, ZenohSettings  # noqa: E402
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+HOST = "127.0.0.1"
+PORT_BASE = 17550
+F_UT = 50.0
+SEED = 3
+TARGET_P99_MS = 2.0
+TARGET_FPS = 20_000
+TARGET_VEHICLES = 200
+_HEADING_SEQ = struct.Struct("<I")  # binary heading frame: seq at byte 12 (header 4 + t 8)
+
+
+def endpoint(port: int) -> str:
+    return f"tcp/{HOST}:{port}"
+
+
+# ------------------------------------------------------------------ workload
+def warm_calibration() -> Calibration:
+    """The calibration of the benchmark distortion, fitted offline (figure 8 + level)."""
+    drive = simulate.make_drive("figure8+level", 3000, SEED)
+    est = OnlineCalibrator(field_strength=F_UT)
+    for m, a in zip(drive.rec.raw, drive.rec.accel, strict=True):
+        est.update(m, a)
+    if est.calibration is None:
+        raise RuntimeError("benchmark: no calibration from the warm-up drive")
+    return est.calibration
+
+
+def level_payloads(n: int, encoding: str) -> tuple[list[bytes], list[bytes]]:
+    """(raw, accel) payloads of a level drive through the benchmark distortion."""
+    drive = simulate.make_drive("level", n, SEED)
+    raw, acc = [], []
+    for i in range(n):
+        m, a, _ = simulate.samples_at(drive, i)
+        raw.append(wire.encode_payload(m, encoding)[0])
+        acc.append(wire.encode_payload(a, encoding)[0])
+    return raw, acc
+
+
+def heading_seq(payload: bytes) -> int:
+    """seq of a heading payload (binary: fixed offset; JSON: parsed)."""
+    if payload[:2] == wire.MAGIC:
+        return _HEADING_SEQ.unpack_from(payload, 12)[0]
+    return wire.heading_from_json(payload).seq
+
+
+def raw_seq(payload: bytes) -> int:
+    return wire.decode_payload("mag", payload).seq
+
+
+# ------------------------------------------------------------------ children
+@dataclass
+class Child:
+    proc: subprocess.Popen
+    log_path: Path
+    port: int
+
+    def final_counters(self) -> dict:
+        """received/used/dropped from the service's last log line (after stop())."""
+        for line in reversed(self.log_path.read_text(errors="replace").splitlines()):
+            m = re.search(r"stopped: received (\d+), used (\d+), dropped (\{.*\})", line)
+            if m:
+                return {"received": int(m.group(1)), "used": int(m.group(2)),
+                        "dropped": ast.literal_eval(m.group(3))}
+        return {}
+
+    def stop(self) -> int:
+        """SIGTERM, then SIGKILL after 10 s; the exit code."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        return self.proc.returncode
+
+
+def _env() -> dict[str, str]:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(REPO_ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    return env
+
+
+def _wait_for_line(child: Child, text: str, timeout_s: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if child.proc.poll() is not None:
+            raise RuntimeError(f"child exited ({child.proc.returncode}):\n"
+                               + child.log_path.read_text(errors="replace")[-3000:])
+        if text in child.log_path.read_text(errors="replace"):
+            return
+        time.sleep(0.02)
+    raise RuntimeError(f"child not ready after {timeout_s} s:\n"
+                       + child.log_path.read_text(errors="replace")[-3000:])
+
+
+@contextlib.contextmanager
+def service_child(tmp: Path, port: int, vehicle: str, encoding: str,
+                  extra: tuple[str, ...] = ()) -> Iterator[Child]:
+    log_path = tmp / f"service-{port}.log"
+    cmd = [sys.executable, "-m", "magsphere", "run", "--vehicle", vehicle,
+           "--listen", endpoint(port), "--state-dir", str(tmp / "state"), "--field-strength",
+           str(F_UT), "--encoding", encoding, "--log-level", "INFO", *extra]
+    with open(log_path, "wb") as logf:
+        proc = subprocess.Popen(cmd, cwd=REPO_ROOT, env=_env(), stdout=logf,
+                                stderr=subprocess.STDOUT)
+    child = Child(proc, log_path, port)
+    try:
+        _wait_for_line(child, "magsphere running")
+        yield child
+    finally:
+        child.stop()
+
+
+@contextlib.contextmanager
+def echo_child(tmp: Path, port: int) -> Iterator[Child]:
+    log_path = tmp / f"echo-{port}.log"
+    cmd = [sys.executable, "-m", "benchmarks.service", "--echo-child", str(port)]
+    with open(log_path, "wb") as logf:
+        proc = subprocess.Popen(cmd, cwd=REPO_ROOT, env=_env(), stdout=logf,
+                                stderr=subprocess.STDOUT)
+    child = Child(proc, log_path, port)
+    try:
+        _wait_for_line(child, "echo ready")
+        yield child
+    finally:
+        child.stop()
+
+
+def run_echo(port: int) -> int:
+    """The baseline child: republish every raw payload unchanged on ``bench/echo``."""
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    with ZenohLink(ZenohSettings(mode="peer", listen=(endpoint(port),))) as link:
+        pubs: dict[str, object] = {}
+
+        def on_raw(key: str, payload: bytes, encoding: str | None, attachment) -> None:
+            out_key = key.rsplit("/mag/raw", 1)[0] + "/heading"
+            pub = pubs.get(out_key)
+            if pub is None:
+                pub = pubs[out_key] = link.publisher(out_key, encoding or wire.ENCODING_JSON)
+            pub.put(payload)
+
+        link.subscribe("vehicle/*/mag/raw", on_raw)
+        print("echo ready", flush=True)
+        while not stop.wait(0.1):
+            pass
+    return 0
+
+
+# ------------------------------------------------------------------ client side
+@dataclass
+class Client:
+    """This process's peer: publishers per vehicle, one heading subscription."""
+
+    link: ZenohLink
+    encoding: str
+    headings: list[tuple[int, str, bytes]] = field(default_factory=list)
+
+    def subscribe(self) -> None:
+        """Headings of every vehicle, timestamped on Zenoh's receiving thread."""
+        subscribe_headings(self.link, self.headings)
+
+    def start(self, vehicles: list[str]) -> dict[str, tuple[object, object]]:
+        self.subscribe()
+        mag_enc = wire.encode_payload(MagSample(0.0, 0, (0.0, 0.0, 0.0)), self.encoding)[1]
+        acc_enc = wire.encode_payload(AccelSample(0.0, 0, (0.0, 0.0, 0.0)), self.encoding)[1]
+        pubs = {}
+        for v in vehicles:
+            pubs[v] = (self.link.publisher(f"vehicle/{v}/mag/raw", mag_enc, reliable_block=True),
+                       self.link.publisher(f"vehicle/{v}/imu/accel", acc_enc,
+                                           reliable_block=True))
+        for raw_pub, _ in pubs.values():
+            if not raw_pub.wait_matching(10.0):
+                raise RuntimeError(f"no subscriber on {raw_pub.key}")
+        # A round trip to the service: our subscriptions, declared before it, are known there.
+        self.link.get_replies("vehicle/" + vehicles[0] + "/mag/calibration", 2.0)
+        time.sleep(0.05)
+        return pubs
+
+
+def subscribe_headings(link: ZenohLink, into: list) -> None:
+    """Append (monotonic_ns, key, payload) of every heading to ``into``.
+
+    The callback runs on the thread that receives from the link (not one Python
+    thread per subscription), so receiving costs as little as Python allows.
+    """
+    def on_heading(sample: zenoh.Sample) -> None:
+        into.append((time.monotonic_ns(), str(sample.key_expr), sample.payload.to_bytes()))
+
+    link.session.declare_subscriber("vehicle/*/heading",
+                                    zenoh.handlers.Callback(on_heading, indirect=False))
+
+
+@contextlib.contextmanager
+def client(port: int, encoding: str) -> Iterator[Client]:
+    link = ZenohLink(ZenohSettings(mode="peer", listen=(), connect=(endpoint(port),)))
+    link.open()
+    try:
+        if not link.wait_for_peers(1, 10.0):
+            raise RuntimeError(f"could not connect to {endpoint(port)}")
+        yield Client(link, encoding)
+    finally:
+        link.close()
+
+
+def pace(schedule_s: np.ndarray, send) -> tuple[np.ndarray, float]:
+    """Call send(i) for every i at (or just after) schedule_s[i] (s from now).
+
+    Everything due is sent, then the loop sleeps until the next item. Returns
+    the monotonic_ns send times and the largest lateness (s) behind schedule.
+    """
+    sent = np.zeros(len(schedule_s), dtype=np.int64)
+    t0 = time.perf_counter() + 0.01
+    late = 0.0
+    i, n = 0, len(schedule_s)
+    while i < n:
+        now = time.perf_counter()
+        while i < n and t0 + schedule_s[i] <= now:
+            sent[i] = time.monotonic_ns()
+            send(i)
+            late = max(late, now - (t0 + schedule_s[i]))
+            i += 1
+            now = time.perf_counter()
+        if i < n:
+            d = t0 + schedule_s[i] - time.perf_counter()
+            if d > 0:
+                time.sleep(d)
+    return sent, late
+
+
+def wait_quiet(c: Client, expected: int, quiet_s: float = 0.5, timeout_s: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    last, last_change = -1, time.monotonic()
+    while time.monotonic() < deadline and len(c.headings) < expected:
+        n = len(c.headings)
+        if n != last:
+            last, last_change = n, time.monotonic()
+        elif time.monotonic() - last_change > quiet_s:
+            return
+        time.sleep(0.02)
+
+
+def ms(ns: np.ndarray, q: float) -> float:
+    return float(np.percentile(ns, q)) / 1e6 if len(ns) else float("nan")
+
+
+# ------------------------------------------------------------------ (a) latency
+@dataclass
+class LatencyResult:
+    name: str
+    sent: int
+    received: int
+    lat_ns: np.ndarray
+    late_s: float
+
+
+#: Samples sent (as fast as possible, not measured) before a latency measurement: a
+#: (warm-)started estimator evaluates candidate fits every 100 samples during its
+#: first 1000 (about 2.5 ms each on the service's thread); past them it evaluates
+#: every 1500 samples or 10 % growth, which is the steady state measured here.
+LATENCY_WARMUP = 1200
+
+
+def measure_latency(port: int, encoding: str, n: int, rate_hz: float, name: str,
+                    payloads: tuple[list[bytes], list[bytes]]) -> LatencyResult:
+    """Samples 0..LATENCY_WARMUP-1 in a burst, then n samples paced at rate_hz (measured)."""
+    raw, acc = payloads
+    w = LATENCY_WARMUP
+    with client(port, encoding) as c:
+        pubs = c.start(["bench"])
+        raw_pub, acc_pub = pubs["bench"]
+        for i in range(w):
+            acc_pub.put(acc[i])
+            raw_pub.put(raw[i])
+        wait_quiet(c, w)
+        c.headings.clear()
+        time.sleep(0.2)
+
+        def send(i: int) -> None:
+            acc_pub.put(acc[w + i])
+            raw_pub.put(raw[w + i])
+
+        sent, late = pace(np.arange(n) / rate_hz, send)
+        wait_quiet(c, n)
+        got = list(c.headings)
+    lat = []
+    decode = raw_seq if name.startswith("bare") else heading_seq
+    for t_rx, _key, payload in got:
+        i = decode(payload) - w
+        if 0 <= i < n:
+            lat.append(t_rx - sent[i])
+    return LatencyResult(name, n, len(lat), np.array(lat, dtype=np.int64), late)
+
+
+def bench_latency(tmp: Path, quick: bool, encodings: list[str]) -> list[LatencyResult]:
+    rate = 500.0
+    n = int(rate * (1.0 if quick else 4.0))
+    out = []
+    port = PORT_BASE
+    for enc in encodings:
+        payloads = level_payloads(LATENCY_WARMUP + n, enc)
+        with echo_child(tmp, port):
+            out.append(measure_latency(port, enc, n, rate, f"bare zenoh echo ({enc})", payloads))
+        port += 1
+        with service_child(tmp, port, "bench", enc):
+            out.append(measure_latency(port, enc, n, rate, f"magsphere run ({enc})", payloads))
+        port += 1
+    return out
+
+
+# ------------------------------------------------------------------ (b) throughput
+@dataclass
+class ThroughputResult:
+    name: str
+    frames: int
+    publish_s: float
+    received: int
+    span_s: float
+    counters: dict
+
+
+def bench_throughput(tmp: Path, quick: bool, encodings: list[str],
+                     port0: int) -> list[ThroughputResult]:
+    n = 20_000 if quick else 100_000
+    out = []
+    for k, enc in enumerate(encodings):
+        raw, _ = level_payloads(n, enc)
+        with service_child(tmp, port0 + k, "bench", enc) as svc:
+            with client(port0 + k, enc) as c:
+                raw_pub, _ = c.start(["bench"])["bench"]
+                t0 = time.monotonic_ns()
+                for p in raw:
+                    raw_pub.put(p)
+                t1 = time.monotonic_ns()
+                wait_quiet(c, n, quiet_s=1.0, timeout_s=60.0)
+                got = list(c.headings)
+        span = ((got[-1][0] - t0) / 1e9) if got else float("nan")
+        out.append(ThroughputResult(f"raw only ({enc})", n, (t1 - t0) / 1e9, len(got), span,
+                                    svc.final_counters()))
+    return out
+
+
+# ------------------------------------------------------------------ (c) fleet
+@dataclass
+class FleetResult:
+    vehicles: int
+    sent: int
+    received: int
+    lat_ns: np.ndarray
+    late_s: float
+    send_rate: float
+    join_ms: float
+    counters: dict
+
+
+FLEET_WARM = 25  # samples per vehicle while the vehicles join (0.5 s, not measured)
+
+
+def fleet_phase(pubs: list, raw: list[bytes], first: int, count: int
+                ) -> tuple[np.ndarray, float, float]:
+    """Samples first..first+count-1 of K vehicles, frame f (sample first + f // K of
+    vehicle f % K) at f * 20 ms / K: (send times, largest lateness s, frames/s)."""
+    k = len(pubs)
+
+    def send(f: int) -> None:
+        pubs[f % k].put(raw[first + f // k])
+
+    t0 = time.perf_counter()
+    sent, late = pace(np.arange(count * k) * (0.02 / k), send)
+    return sent, late, len(sent) / (time.perf_counter() - t0)
+
+
+def run_publisher(spec_file: str) -> int:
+    """The fleet publisher child: K vehicles at 50 Hz; send times saved to spec["out"]."""
+    spec = json.loads(Path(spec_file).read_text())
+    n_veh, warm, per_vehicle = spec["vehicles"], spec["warm"], spec["per_vehicle"]
+    raw, _ = level_payloads(warm + per_vehicle, spec["encoding"])
+    enc = wire.encode_payload(MagSample(0.0, 0, (0.0, 0.0, 0.0)), spec["encoding"])[1]
+    settings = ZenohSettings(mode="peer", listen=(), connect=(endpoint(spec["port"]),))
+    with ZenohLink(settings) as link:
+        if not link.wait_for_peers(1, 10.0):
+            return 3
+        pubs = [link.publisher(f"vehicle/veh-{j:04d}/mag/raw", enc, reliable_block=True)
+                for j in range(n_veh)]
+        if not all(p.wait_matching(10.0) for p in pubs):
+            return 3
+        sent_warm, _, _ = fleet_phase(pubs, raw, 0, warm)
+        time.sleep(1.0)  # the joins' backlog drains
+        sent, late, rate = fleet_phase(pubs, raw, warm, per_vehicle)
+        np.savez(spec["out"], sent_warm=sent_warm, sent=sent, late=np.array(late),
+                 rate=np.array(rate))
+        time.sleep(0.3)
+    return 0
+
+
+def bench_fleet(tmp: Path, quick: bool, encoding: str, port0: int,
+                counts: list[int]) -> list[FleetResult]:
+    """Three processes: the service, a publisher child (K vehicles), this one subscribing.
+
+    The K vehicles join (FLEET_WARM samples each, the worst latency is "join max"),
+    then `duration` seconds are measured.
+    """
+    duration = 1.5 if quick else 3.0
+    warm, per_vehicle = FLEET_WARM, int(50 * duration)
+    out = []
+    for k, n_veh in enumerate(counts):
+        port = port0 + k
+        spec_file = tmp / f"fleet-{n_veh}.json"
+        result = tmp / f"fleet-{n_veh}.npz"
+        spec_file.write_text(json.dumps({"port": port, "vehicles": n_veh, "warm": warm,
+                                         "per_vehicle": per_vehicle, "encoding": encoding,
+                                         "out": str(result)}))
+        headings: list[tuple[int, str, bytes]] = []
+        with service_child(tmp, port, "*", encoding) as svc:
+            with client(port, encoding) as c:
+                subscribe_headings(c.link, headings)
+                c.link.get_replies("vehicle/veh-0000/mag/calibration", 2.0)  # round trip
+                proc = subprocess.Popen(
+                    [sys.executable, "-m", "benchmarks.service", "--publisher-child",
+                     str(spec_file)], cwd=REPO_ROOT, env=_env())
+                try:
+                    rc = proc.wait(timeout=60 + 3 * duration)
+                finally:
+                    if proc.poll() is None:
+                        proc.kill()
+                        proc.wait()
+                if rc != 0:
+                    raise RuntimeError(f"fleet publisher child exited {rc}")
+                c.headings = headings
+                wait_quiet(c, (warm + per_vehicle) * n_veh)
+                got = list(headings)
+        data = np.load(result)
+        sent_warm, sent = data["sent_warm"], data["sent"]
+        join, lat = [], []
+        for t_rx, key, payload in got:
+            j = int(key.split("/")[1][4:])
+            i = heading_seq(payload)
+            if i < warm:
+                join.append(t_rx - sent_warm[i * n_veh + j])
+            elif i - warm < per_vehicle:
+                lat.append(t_rx - sent[(i - warm) * n_veh + j])
+        out.append(FleetResult(n_veh, len(sent), len(lat), np.array(lat, dtype=np.int64),
+                               float(data["late"]), float(data["rate"]),
+                               max(join, default=float("nan")) / 1e6, svc.final_counters()))
+    return out
+
+
+# ------------------------------------------------------------------ report
+def report(lat: list[LatencyResult], thr: list[ThroughputResult], fleet: list[FleetResult],
+           fleet_encoding: str) -> None:
+    print("### (a) latency: raw frame published -> heading received (500 Hz, raw + accel, "
+          f"after {LATENCY_WARMUP} warm-up samples)\n")
+    rows = []
+    for r in lat:
+        rows.append([r.name, r.sent, r.received, fmt(ms(r.lat_ns, 50)), fmt(ms(r.lat_ns, 99)),
+                     fmt(float(r.lat_ns.max()) / 1e6 if len(r.lat_ns) else float("nan")),
+                     fmt(r.late_s * 1e3)])
+    print(table(["path", "sent", "received", "p50 ms", "p99 ms", "max ms",
+                 "publisher late max ms"], rows))
+    worst = max((ms(r.lat_ns, 99) for r in lat if r.name.startswith("magsphere")),
+                default=float("nan"))
+    print(f"\nTarget p99 < {TARGET_P99_MS:g} ms: "
+          f"{'met' if worst < TARGET_P99_MS else 'NOT met'} (worst service p99 {fmt(worst)} ms)\n")
+
+    print("### (b) throughput: raw frames as fast as possible (publisher BLOCK)\n")
+    rows = []
+    for r in thr:
+        st = r.counters
+        rows.append([r.name, r.frames, fmt(r.frames / r.publish_s), st.get("used", "-"),
+                     r.received, fmt(r.received / r.span_s if r.span_s > 0 else float("nan")),
+                     st.get("dropped", {}) or "none"])
+    print(table(["frames", "published", "published/s", "used by service", "headings received",
+                 "received/s", "service dropped"], rows))
+    best = max((r.received / r.span_s for r in thr if r.span_s > 0), default=float("nan"))
+    print(f"\nTarget >= {TARGET_FPS} frames/s: {'met' if best >= TARGET_FPS else 'NOT met'} "
+          f"(best {fmt(best)} headings/s)\n")
+
+    print(f"### (c) fleet: K vehicles at 50 Hz each, spread over 20 ms ({fleet_encoding})\n")
+    rows = []
+    ok = 0
+    for r in fleet:
+        frac = r.received / r.sent if r.sent else float("nan")
+        p99 = ms(r.lat_ns, 99)
+        rows.append([r.vehicles, r.sent, fmt(r.send_rate), r.received, f"{frac:.4f}",
+                     fmt(ms(r.lat_ns, 50)), fmt(p99),
+                     fmt(float(r.lat_ns.max()) / 1e6 if len(r.lat_ns) else float("nan")),
+                     fmt(r.late_s * 1e3), fmt(r.join_ms), r.counters.get("dropped") or "none"])
+        if frac >= 0.999 and p99 < TARGET_P99_MS:
+            ok = max(ok, r.vehicles)
+    print(table(["vehicles", "frames sent", "sent/s", "headings received", "received fraction",
+                 "p50 ms", "p99 ms", "max ms", "publisher late max ms", "join max ms",
+                 "service dropped"], rows))
+    print(f"\nTarget >= {TARGET_VEHICLES} vehicles at 50 Hz (all received, p99 < "
+          f"{TARGET_P99_MS:g} ms): {'met' if ok >= TARGET_VEHICLES else 'NOT met'} "
+          f"(largest K meeting it: {ok or 'none'})")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.service", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true", help="shorter runs (CI)")
+    parser.add_argument("--encoding", choices=("json", "binary", "both"), default="both",
+                        help="payload encoding for (a) and (b) (default both)")
+    parser.add_argument("--fleet-encoding", choices=("json", "binary"), default="json")
+    parser.add_argument("--vehicles", type=int, nargs="*", default=None,
+                        help="fleet sizes for (c) (default 50 100 200 300; --quick 50 200)")
+    parser.add_argument("--echo-child", type=int, default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--publisher-child", default=None, help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.echo_child is not None:
+        return run_echo(args.echo_child)
+    if args.publisher_child is not None:
+        return run_publisher(args.publisher_child)
+    encodings = ["json", "binary"] if args.encoding == "both" else [args.encoding]
+    counts = args.vehicles or ([50, 200] if args.quick else [50, 100, 200, 300])
+    print("## magsphere service benchmark" + (" (--quick)" if args.quick else "") + "\n")
+    print(machine_line() + "\n")
+    load = os.getloadavg()[0]
+    print(f"load average (1 min) before the run: {load:.2f}"
+          + (" -- other processes are using the CPU: the figures below are pessimistic"
+             if load > 0.5 else "") + "\n")
+    warn = pinning_warning(_NUMPY_WAS_IMPORTED)
+    if warn:
+        print(warn + "\n")
+    cal = warm_calibration()
+    with tempfile.TemporaryDirectory(prefix="magsphere-bench-") as d:
+        tmp = Path(d)
+        state = tmp / "state"
+        state.mkdir()
+        for v in ["bench"] + [f"veh-{j:04d}" for j in range(max(counts))]:
+            save_calibration(str(state / f"{v}.calibration.json"), cal)
+        lat = bench_latency(tmp, args.quick, encodings)
+        thr = bench_throughput(tmp, args.quick, encodings, PORT_BASE + 10)
+        fleet = bench_fleet(tmp, args.quick, args.fleet_encoding, PORT_BASE + 20, counts)
+    report(lat, thr, fleet, args.fleet_encoding)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
