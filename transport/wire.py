@@ -189,7 +189,7 @@ def _enc_float(value: Any, ctx: str, name: str) -> float:
     except (TypeError, ValueError, OverflowError):
         raise WireError(f"{ctx}: {name} must be a number, got {_short(value)}") from None
     if not math.isfinite(f):
-        raise WireError(f"{ctx}: {name} is not finite ({f!r})")
+        raise WireError(f"{ctx}: {name} is not finite: out of range ({f!r})")
     return f
 
 
@@ -443,13 +443,6 @@ def _reject_constant(name: str) -> Any:
     raise WireError(f"non-finite number {name} is not allowed")
 
 
-def _parse_float(text: str) -> float:
-    f = float(text)
-    if not math.isfinite(f):
-        raise WireError(f"number {text[:40]} is out of range")
-    return f
-
-
 def _no_duplicates(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for key, value in pairs:
@@ -472,9 +465,10 @@ def _parse_json(data: Any, ctx: str) -> Any:
         except UnicodeDecodeError as exc:
             raise WireError(f"{ctx}: not valid UTF-8: {exc}") from None
     try:
+        # floats parse in C; an out-of-range literal (1e999) becomes inf and is then
+        # refused by the finiteness check of every number read
         return json.loads(
-            text, parse_constant=_reject_constant, parse_float=_parse_float,
-            object_pairs_hook=_no_duplicates,
+            text, parse_constant=_reject_constant, object_pairs_hook=_no_duplicates,
         )
     except WireError as exc:
         raise WireError(f"{ctx}: {exc}") from None
@@ -505,7 +499,7 @@ def _json_number(value: Any, ctx: str, name: str) -> float:
     except OverflowError:
         raise WireError(f"{ctx}: {name} is out of range") from None
     if not math.isfinite(f):
-        raise WireError(f"{ctx}: {name} is not finite ({f!r})")
+        raise WireError(f"{ctx}: {name} is not finite: out of range ({f!r})")
     return f
 
 
@@ -605,8 +599,47 @@ def gyro_from_json(data: bytes | str) -> GyroSample:
     return _vec_from_json(KIND_GYRO, data)
 
 
+def _jnum(v: Any) -> str | None:
+    """JSON text of a finite float/int (None for None); raises ValueError otherwise."""
+    if v is None:
+        return "null"
+    if type(v) is float and math.isfinite(v):
+        return repr(v)
+    raise ValueError
+
+
+def _heading_json_fast(out: HeadingOutput) -> bytes | None:
+    """The common case of :func:`heading_to_json` without the generic encoder."""
+    try:
+        if type(out) is not HeadingOutput or type(out.seq) is not int or not (
+            0 <= out.seq <= _UINT32_MAX
+        ) or out.state not in STATE_CODES or type(out.units) is not str or not out.units:
+            return None
+        if out.field is None:
+            fld = "null"
+        else:
+            x, y, z = out.field
+            fld = f"[{_jnum(x)}, {_jnum(y)}, {_jnum(z)}]"
+        t = float(out.t_s)
+        if not math.isfinite(t):
+            return None
+        units = json.dumps(out.units)
+        return (
+            f'{{"t": {t!r}, "seq": {out.seq}, "heading_deg": {_jnum(out.heading_deg)}, '
+            f'"true_heading_deg": {_jnum(out.true_heading_deg)}, '
+            f'"uncertainty_deg": {_jnum(out.uncertainty_deg)}, "state": "{out.state}", '
+            f'"field": {fld}, "units": {units}, '
+            f'"level_assumed": {"true" if out.level_assumed else "false"}}}'
+        ).encode()
+    except (ValueError, TypeError):
+        return None
+
+
 def heading_to_json(out: HeadingOutput) -> bytes:
     """The heading JSON form of CONVENTIONS.md, plus the extra key "level_assumed"."""
+    fast = _heading_json_fast(out)
+    if fast is not None:
+        return fast
     ctx = "heading_to_json"
     _check_type(out, HeadingOutput, ctx)
     fld = None if out.field is None else list(_enc_vec(out.field, ctx, "field", f32=False))
