@@ -3,9 +3,14 @@
 Transport threads (Zenoh callbacks, the CAN receive thread) only put frames on a
 bounded queue; the main thread takes them in order, decodes, runs the vehicle's
 pipeline and publishes. When the queue is full the oldest frame is dropped and
-counted (newest kept). A bad frame is counted by reason and dropped; nothing a
-frame contains can stop the service. SIGTERM/SIGINT stop it cleanly: the last
-calibration is persisted and the sessions are closed.
+counted (newest kept). A bad frame is counted by reason (``bad_mag_frame:wrong_size``,
+``bad_accel_frame:missing_key``, ...) and dropped; nothing a frame contains can stop
+the service. Streams may reach the queue out of order (Zenoh runs each subscription
+on its own thread): a raw sample waits, at most ``service.reorder_window_s``, for the
+accelerometer sample of its time, and accelerometer/gyro samples running ahead of
+the raw stream are kept until it gets there (see "stream order" below).
+SIGTERM/SIGINT stop it cleanly: the last calibration is persisted and the
+sessions are closed.
 """
 
 from __future__ import annotations
@@ -37,9 +42,13 @@ log = logging.getLogger(__name__)
 
 KINDS = ("mag", "accel", "gyro")
 
-#: An accelerometer stream with no frame for this long (s, wall clock) is taken
+#: An accelerometer stream with no frame for this long (s, arrival times) is taken
 #: as stopped: raw samples are no longer held for it.
 ACCEL_STREAM_TIMEOUT_S = 0.5
+#: Longest wait (s) of a raw sample for an accelerometer stream not seen yet (a
+#: vehicle's first ACCEL_STREAM_TIMEOUT_S); shorter than reorder_window_s, so a
+#: vehicle without accelerometer pays little when it joins.
+FIRST_ACCEL_WAIT_S = 0.05
 #: Most raw samples held per vehicle (the oldest are used beyond it).
 MAX_HELD = 1000
 #: Most accelerometer (and gyro) samples kept ahead of a vehicle's raw stream.
@@ -315,7 +324,9 @@ class Service:
 
     def _hold(self, vehicle: str, s: MagSample) -> None:
         held = self._held.setdefault(vehicle, collections.deque())
-        deadline = time.monotonic() + self._window
+        wait = self._window if vehicle in self._accel_streams else min(
+            self._window, FIRST_ACCEL_WAIT_S)  # a stream not seen yet: wait less
+        deadline = time.monotonic() + wait
         held.append((deadline, s))
         self._release_at = min(self._release_at, deadline)
         self.counters["mag_held"] += 1
@@ -324,15 +335,14 @@ class Service:
 
     def _accel_arrived(self, vehicle: str, s: AccelSample, arrived: float) -> None:
         a = self._accel_streams.get(vehicle)
-        now = arrived
         if a is None:
-            self._accel_streams[vehicle] = [now, s.t_s, None]
+            self._accel_streams[vehicle] = [arrived, s.t_s, None]
         else:
             dt = s.t_s - a[1]
-            if dt > 0:
+            if dt > 0:  # (an older sample arriving late changes neither t nor period)
                 a[2] = dt if a[2] is None else 0.9 * a[2] + 0.1 * dt
                 a[1] = s.t_s
-            a[0] = max(a[0], now)
+            a[0] = max(a[0], arrived)
         held = self._held.get(vehicle)
         if held:
             n = 0
@@ -404,7 +414,7 @@ class Service:
             # those whose wait ran out, and those waiting now
             "mag_held": self.counters["mag_held"],
             "mag_hold_timeouts": self.counters["mag_hold_timeouts"],
-            "mag_waiting": sum(len(h) for h in self._held.values()),
+            "mag_waiting": sum(len(h) for h in list(self._held.values())),
             "rate_hz": received / up if up > 0 else 0.0,
         }
         if vehicle is not None and vehicle in self.vehicles:

@@ -75,7 +75,7 @@ class VehiclePipeline:
             settings.estimator, field_strength=settings.field_strength, units=settings.units,
             convention=settings.convention, initial=initial,
         )
-        self._published: Calibration | None = None
+        self._published: Calibration | None = initial  # a warm start is not a change
         self._announced: Calibration | None = None
         self._last_mag_t = -math.inf
 

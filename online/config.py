@@ -39,7 +39,7 @@ class EstimatorConfig:
     #: ``evaluate_every_accepted`` samples (change detection runs at each), where
     #: a new candidate is fitted only if the count grew by ``evaluate_growth``.
     evaluate_every_accepted: int = 3000
-    evaluate_growth: float = 0.1
+    evaluate_growth: float = 0.05
     #: Samples folded into the information matrix per block (a read always flushes).
     block_size: int = 256
     #: Fewest samples for any fit.
@@ -118,7 +118,7 @@ class EstimatorConfig:
     #: worse there and its heading uncertainty is lower by at least
     #: ``min_uncertainty_improvement`` (a fraction).
     min_improvement: float = 0.02
-    min_uncertainty_improvement: float = 0.1
+    min_uncertainty_improvement: float = 0.04
     #: Alignment of the magnetometer to the accelerometer (needs accelerometer
     #: samples): 1-sigma prior (deg) of each rotation component; 0 disables it.
     alignment_prior_deg: float = 10.0

@@ -23,6 +23,7 @@ import sys
 import threading
 import time
 import tomllib
+import typing
 import uuid
 from pathlib import Path
 
@@ -37,7 +38,6 @@ from magsphere.persistence import load_calibration, save_calibration
 from magsphere.service import Frame, Service, wire_reason
 from magsphere.service_config import (
     CanSection,
-    KeysSection,
     LocationSection,
     ServiceConfig,
     ServiceSection,
@@ -47,7 +47,6 @@ from magsphere.service_config import (
 )
 from online import OnlineCalibrator
 from online.config import EstimatorConfig
-from online.heading_filter import HeadingFilterConfig
 from online.types import AccelSample, Calibration, HeadingOutput, MagSample
 from transport import wire
 from transport.can_io import CanCodec, CanSettings, samples_from_log
@@ -943,25 +942,30 @@ def test_example_config_documents_every_option(tmp_path) -> None:
     doc = tomllib.loads(path.read_text())
     cfg = load_service_config(str(path))  # loads as it stands
     assert isinstance(cfg, ServiceConfig)
-    tables = {
-        "service": (doc["service"], ServiceSection),
-        "location": (doc["location"], LocationSection),
-        "zenoh": ({k: v for k, v in doc["zenoh"].items() if k != "keys"}, ZenohSection),
-        "zenoh.keys": (doc["zenoh"]["keys"], KeysSection),
-        "can": (doc["can"], CanSection),
-        "gyro": (doc["gyro"], HeadingFilterConfig),
-    }
-    for name, (table, cls) in tables.items():
-        want = _dataclass_fields(cls) - ({"keys"} if cls is ZenohSection else set())
-        assert set(table) == want, (name, sorted(want - set(table)), sorted(set(table) - want))
+    # every table of ServiceConfig, every key of its dataclass (nested: [zenoh.keys])
+    hints = typing.get_type_hints(ServiceConfig)
+
+    def check(table: dict, cls, where: str) -> None:
+        sub = {f.name for f in dataclasses.fields(cls)
+               if dataclasses.is_dataclass(typing.get_type_hints(cls)[f.name])}
+        want = _dataclass_fields(cls) - sub
+        got = set(table) - sub
+        assert got == want, (where, sorted(want - got), sorted(got - want))
+        for name in sub:
+            check(table[name], typing.get_type_hints(cls)[name], f"{where}.{name}")
+
     assert set(doc) == {f.name for f in dataclasses.fields(ServiceConfig)}
+    for f in dataclasses.fields(ServiceConfig):
+        if f.name != "estimator":
+            check(doc[f.name], hints[f.name], f.name)
     # [estimator] refers to configs/estimator.toml, which documents every key
     assert "configs/estimator.toml" in path.read_text()
     est = tomllib.loads((ROOT / "configs" / "estimator.toml").read_text())["estimator"]
     assert set(est) == _dataclass_fields(EstimatorConfig)
     # every value is the dataclass default, except the documented examples
     defaults = ServiceConfig()
-    for section in ("service", "zenoh", "can", "gyro"):
+    for section in [f.name for f in dataclasses.fields(ServiceConfig)
+                    if f.name not in ("location", "estimator")]:
         got, ref = getattr(cfg, section), getattr(defaults, section)
         diff = {f.name for f in dataclasses.fields(ref) if getattr(got, f.name) != getattr(
             ref, f.name)}
