@@ -24,7 +24,6 @@ import argparse
 import contextlib
 import csv
 import dataclasses
-import json
 import math
 import os
 import sys
@@ -36,12 +35,12 @@ import numpy as np
 
 from magsphere import demo, run, simulate
 from magsphere.csvlog import LogChunk, LogFormatError, LogStats, iter_log
-from magsphere.persistence import record_json, write_text_atomic
+from magsphere.persistence import load_calibration, record_json, write_text_atomic
 from magsphere.settings import load_estimator_config
 from online.config import ConfigError, EstimatorConfig
 from online.estimator import Decision, OnlineCalibrator
 from online.heading import magnetic_heading_deg_scalar
-from online.record import FORMAT, from_record, to_record
+from online.record import FORMAT, to_record
 from online.types import Calibration, CalibrationError, InvalidSample
 
 #: Most points a fit report plots (a log is subsampled to this many).
@@ -118,19 +117,14 @@ def _stream_log(path: str) -> tuple[LogStats, Iterator[LogChunk]]:
 
 
 def _load_calibration(path: str) -> Calibration:
+    """The record of --calibration (the same reader as the service's warm start)."""
     try:
-        with open(path, encoding="utf-8") as fh:
-            rec = json.load(fh)
-    except FileNotFoundError:
-        raise _UsageError(f"--calibration: {path}: file not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise _UsageError(f"--calibration: {path}: cannot read: {exc}") from None
-    except json.JSONDecodeError as exc:
-        raise _UsageError(f"--calibration: {path}: not valid JSON: {exc}") from None
-    try:
-        return from_record(rec)
-    except (CalibrationError, TypeError, ValueError) as exc:
-        raise _UsageError(f"--calibration: {path}: not a usable calibration: {exc}") from None
+        cal = load_calibration(path)
+    except CalibrationError as exc:
+        raise _UsageError(f"--calibration: {exc}") from None
+    if cal is None:
+        raise _UsageError(f"--calibration: {path}: file not found")
+    return cal
 
 
 def _skipped_text(log: LogStats) -> str:
