@@ -66,7 +66,7 @@ from benchmarks.peers import (  # noqa: E402
     available_methods,
     magsphere_online,
 )
-from benchmarks.speed import bare_rls  # noqa: E402
+from benchmarks.speed import bare_rls, interleaved  # noqa: E402
 from magsphere import simulation as sim  # noqa: E402
 from online import EstimatorConfig, OnlineCalibrator  # noqa: E402
 from online.batch import fit_sphere  # noqa: E402
@@ -451,21 +451,14 @@ def timing(methods: Sequence[Method], n: int, reps: int) -> tuple[str, dict[str,
     for m in methods:
         cases[m.key] = (lambda m=m: _try(m.calibrate, raw, None, F_UT, **opts))
     cases["magsphere_online_update"] = per_sample
-    names = list(cases)
-    times: dict[str, list[float]] = {k: [] for k in names}
-    for rep in range(reps):
-        shift = rep % len(names)
-        for name in names[shift:] + names[:shift]:
-            t0 = time.perf_counter()
-            cases[name]()
-            times[name].append(time.perf_counter() - t0)
+    times = interleaved(cases, reps)
     us = {k: 1e6 * statistics.median(v) / n for k, v in times.items()}
     base = us["bare RLS"]
     label = {m.key: m.label for m in methods}
     label["magsphere_online"] = "magsphere online: `update_many` + `finish`"
     label["magsphere_online_update"] = "magsphere online: `update(row)` per sample + `finish`"
     label["bare RLS"] = "bare 9-parameter numpy RLS (`benchmarks.speed.bare_rls`)"
-    rows = [[label[k], f"{us[k]:.2f}", f"{us[k] / base:.2f}"] for k in names]
+    rows = [[label[k], f"{us[k]:.2f}", f"{us[k] / base:.2f}"] for k in cases]
     txt = table(["method", "µs per sample (median)", "× bare RLS"], rows)
     return txt, us
 

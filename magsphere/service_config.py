@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
-import difflib
 import math
 import os
 import tomllib
@@ -21,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from magsphere.settings import estimator_config_from_table
+from magsphere.settings import estimator_config_from_table, unknown_key
 from online.config import ConfigError, EstimatorConfig
 from online.heading_filter import HeadingFilterConfig
 
@@ -300,9 +299,7 @@ def _from_table(cls: type, table: Any, where: str) -> Any:
     values: dict[str, Any] = {}
     for key, value in table.items():
         if key not in names:
-            close = difflib.get_close_matches(key, names, n=1)
-            hint = f" (did you mean {close[0]!r}?)" if close else ""
-            raise ConfigError(f"{where}: unknown key {key!r}{hint}")
+            raise unknown_key(where, key, names)
         h = hints[key]
         if dataclasses.is_dataclass(h):
             values[key] = _from_table(h, value, f"{where}.{key}")
@@ -322,9 +319,7 @@ def config_from_document(doc: dict[str, Any], source: str = "config") -> Service
     values: dict[str, Any] = {}
     for name, table in doc.items():
         if name not in sections:
-            close = difflib.get_close_matches(name, list(sections), n=1)
-            hint = f" (did you mean [{close[0]}]?)" if close else ""
-            raise ConfigError(f"{source}: unknown table [{name}]{hint}")
+            raise unknown_key(source, name, sections, what="table")
         if name == "estimator":
             values[name] = estimator_config_from_table(table, f"{source}: [estimator]")
         else:

@@ -20,10 +20,22 @@ from typing import Any
 
 from online.config import ConfigError, EstimatorConfig
 
-__all__ = ["ESTIMATOR_TABLE", "estimator_config_from_table", "load_estimator_config"]
+__all__ = [
+    "ESTIMATOR_TABLE", "estimator_config_from_table", "load_estimator_config", "unknown_key",
+]
 
 #: Name of the TOML table holding the estimator settings.
 ESTIMATOR_TABLE = "estimator"
+
+
+def unknown_key(where: str, key: str, known, what: str = "key") -> ConfigError:
+    """The error for an unknown key (or table), with the closest known name as a hint."""
+    close = difflib.get_close_matches(key, list(known), n=1)
+    if what == "table":
+        hint = f" (did you mean [{close[0]}]?)" if close else ""
+        return ConfigError(f"{where}: unknown table [{key}]{hint}")
+    hint = f" (did you mean {close[0]!r}?)" if close else ""
+    return ConfigError(f"{where}: unknown {what} {key!r}{hint}")
 
 
 def _field_types() -> dict[str, str]:
@@ -54,9 +66,7 @@ def estimator_config_from_table(table: Any, where: str = ESTIMATOR_TABLE) -> Est
     values: dict[str, Any] = {}
     for key, value in table.items():
         if key not in types:
-            close = difflib.get_close_matches(key, list(types), n=1)
-            hint = f" (did you mean {close[0]!r}?)" if close else ""
-            raise ConfigError(f"{where}: unknown key {key!r}{hint}")
+            raise unknown_key(where, key, types)
         if types[key] == "float" and isinstance(value, int) and not isinstance(value, bool):
             value = float(value)
         values[key] = value
