@@ -31,6 +31,13 @@ class EstimatorConfig:
     #: ... but never more than this fraction of the memory 1 / (1 - forgetting):
     #: a heavier prior would hold on to an old offset that drifts slowly.
     prior_memory_fraction: float = 0.1
+    #: Noise-bias removal at every full-ellipsoid fit (hyper-accurate least
+    #: squares, :func:`online.quadric.debiased`): the algebraic fit is biased by
+    #: the noise at O(sigma^2), which on a partial sphere moves the centre along
+    #: the covered cap (hemisphere, 10 seeds: 1.21 x the Cramér-Rao bound without,
+    #: 1.04 x with). The noise variance is estimated from the fit's own residual
+    #: this many times (rounds, each on the corrected fit); 0 disables it.
+    noise_bias_rounds: int = 2
     #: Evaluate a candidate fit every this many samples while none is in force ...
     evaluate_every: int = 100
     #: Once a calibration is in force, the next evaluation comes when the
@@ -152,10 +159,9 @@ class EstimatorConfig:
         ):
             v = getattr(self, name)
             _check(isinstance(v, int) and v >= 1, name, "an integer >= 1", self)
-        _check(
-            isinstance(self.disturbance_half_window, int) and self.disturbance_half_window >= 0,
-            "disturbance_half_window", "an integer >= 0", self,
-        )
+        for name in ("disturbance_half_window", "noise_bias_rounds"):
+            v = getattr(self, name)
+            _check(isinstance(v, int) and v >= 0, name, "an integer >= 0", self)
         for name in (
             "min_coverage_ellipsoid", "min_coverage_sphere", "min_azimuth_coverage",
             "disturbance_outlier_fraction", "change_outlier_fraction",

@@ -324,7 +324,8 @@ class OnlineCalibrator:
         if self._x0 is None:
             return None
         try:
-            theta, _, _ = quadric.solve(self._total_information(), model)
+            theta, _, _ = quadric.solve(self._fit_information(self._total_information(), model),
+                                        model)
         except np.linalg.LinAlgError:
             return None
         e, _ = quadric.ellipsoid_from_theta(theta, self._x0, self._scale)
@@ -374,6 +375,18 @@ class OnlineCalibrator:
             total = min(total, self.config.prior_memory_fraction / (1.0 - self._lam))
         weight = total / _PRIOR_DIRECTIONS
         return weight * (p.T @ p)
+
+    def _fit_information(self, z: np.ndarray, model: FitModel) -> np.ndarray:
+        """The information the coefficients are solved from: ``z`` (the total) with
+        the noise bias removed (``noise_bias_rounds``), for the full ellipsoid only.
+
+        The restricted models keep ``z``: their residual is systematic, and on a
+        level drive the (ill-conditioned) correction moved the tilt-aided plane fit
+        by degrees on 2 of 10 seeds."""
+        if model is not FitModel.ELLIPSOID:
+            return z
+        zc, _ = quadric.debiased(z, self._z, self.config.noise_bias_rounds)
+        return zc
 
     def _total_information(self) -> np.ndarray:
         self._decay_to(self.n_decided)
@@ -788,9 +801,15 @@ class OnlineCalibrator:
                     "offset is not observable)",
                 )
         try:
-            theta, zff, _ = quadric.solve(z, model)
+            _, zff, _ = quadric.solve(z, model)  # the information: condition, uncertainty
         except np.linalg.LinAlgError:
             return _Candidate(self._n_fit, model, coverage, condition=math.inf)
+        zc = self._fit_information(z, model)
+        try:
+            theta, _, _ = quadric.solve(zc, model)  # the coefficients: noise bias removed
+        except np.linalg.LinAlgError:
+            zc = z
+            theta, _, _ = quadric.solve(z, model)
         e, why = quadric.ellipsoid_from_theta(theta, self._x0, self._scale)
         if e is None:
             return _Candidate(self._n_fit, model, coverage, not_ellipsoid=why)
@@ -798,7 +817,7 @@ class OnlineCalibrator:
         if model is FitModel.PLANE and self._moments[accel_moments.I_ONE, accel_moments.I_ONE] >= (
             cfg.min_samples
         ):
-            aided = plane.tilt_aided_theta(z, self._moments, theta)
+            aided = plane.tilt_aided_theta(zc, self._moments, theta)
             e_aided = None
             if aided is not None:
                 e_aided, _ = quadric.ellipsoid_from_theta(aided, self._x0, self._scale)

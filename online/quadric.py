@@ -73,6 +73,73 @@ def information(u: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
     return (pt * weights) @ pt.T
 
 
+# d psi / d u along axis a is linear in u: _DPSI_C[a] @ u + _DPSI_D[a] (10,)
+_DPSI_C = np.zeros((3, N_AUG, 3))
+_DPSI_D = np.zeros((3, N_AUG))
+for _a, _rows in enumerate((
+    {0: (2, 0, 0), 2: (0, 2, 0), 3: (0, 0, 2), 9: (2, 0, 0)},
+    {1: (0, 2, 0), 2: (2, 0, 0), 4: (0, 0, 2), 9: (0, 2, 0)},
+    {0: (0, 0, -2), 1: (0, 0, -2), 3: (2, 0, 0), 4: (0, 2, 0), 9: (0, 0, 2)},
+)):
+    for _r, _v in _rows.items():
+        _DPSI_C[_a, _r] = _v
+    _DPSI_D[_a, 5 + _a] = 2.0
+
+
+def noise_information(z: np.ndarray) -> np.ndarray:
+    """The noise part of Z per unit noise variance, N (10, 10).
+
+    For samples u + n with isotropic noise of variance sigma^2 per axis (normalised
+    units), E[Z] = Z_clean + sigma^2 N + O(sigma^4), with
+    N = sum_k w_k (J_k J_k^T + h psi_k^T + psi_k h^T), J_k = d psi / d u at u_k
+    (10, 3) and h = E[psi(u + n) - psi(u)] / sigma^2 = 3 e_9 (the |u|^2 entry).
+    J is linear in u, so N follows from the first and second moments of the
+    samples, which Z holds (:func:`moments`): no per-sample work. Evaluated at the
+    noisy samples the error is O(sigma^4).
+    """
+    n, s1, s2 = moments(z)
+    out = np.zeros((N_AUG, N_AUG))
+    for c, d in zip(_DPSI_C, _DPSI_D, strict=True):
+        cs = c @ s1
+        out += c @ s2 @ c.T + np.outer(cs, d) + np.outer(d, cs) + n * np.outer(d, d)
+    s_psi = z[:, 8]  # sum w psi
+    out[:, 9] += 3.0 * s_psi
+    out[9, :] += 3.0 * s_psi
+    return out
+
+
+def debiased(z: np.ndarray, z_data: np.ndarray, rounds: int) -> tuple[np.ndarray, float]:
+    """Z with the noise bias removed (hyper-accurate least squares), and sigma^2.
+
+    The algebraic fit of noisy samples is biased at O(sigma^2): the noise adds
+    sigma^2 N to Z (:func:`noise_information`). On a partial sphere this bias
+    moves the centre along the covered cap (it trades for the radius), and it was
+    the largest error of the online fit on a hemisphere. sigma^2 is estimated from
+    the ellipsoid fit's own residual, sigma^2 = v^T Z_data v / v^T N v (the
+    noise-induced cost), ``rounds`` times, each on the corrected fit. ``z`` is the
+    information to correct (prior included), ``z_data`` the samples' part (the
+    prior's ideal samples carry no noise). Returns (z, 0.0) unchanged when the
+    correction cannot be made (singular, no positive estimate).
+    """
+    if rounds <= 0:
+        return z, 0.0
+    nz = noise_information(z_data)
+    zc, sigma2 = z, 0.0
+    for _ in range(rounds):
+        try:
+            theta, _, _ = solve(zc, FitModel.ELLIPSOID)
+        except np.linalg.LinAlgError:
+            return z, 0.0
+        v = np.append(theta, 1.0)
+        den = float(v @ nz @ v)
+        s2 = float(v @ z_data @ v) / den if den > 0 else 0.0
+        if not (np.isfinite(s2) and s2 > 0):
+            return z, 0.0
+        sigma2 = s2
+        zc = z - sigma2 * nz
+    return zc, sigma2
+
+
 def theta_to_quadric(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
     """(A, b, c) of the normalised quadric from theta (trace(A) = 3)."""
     d_xx, d_yy, d_xy, d_xz, d_yz, p, q, r, c = (float(v) for v in theta)

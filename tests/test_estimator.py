@@ -443,3 +443,50 @@ def test_alignment_can_be_disabled_and_without_accel_is_absent():
     assert off.calibration.alignment is None
     on = _run(rec.raw, rec.accel)
     assert on.calibration.alignment is not None
+
+
+def test_noise_information_is_the_noise_part_of_z():
+    """E[Z(u + n)] - Z(u) = sigma^2 N(Z): the Jacobian part against finite
+    differences, the whole against a Monte Carlo of noisy copies."""
+    from online import quadric
+
+    rng = np.random.default_rng(3)
+    u = rng.normal(size=(40, 3))
+    w = rng.uniform(0.5, 2.0, 40)
+    z = quadric.information(u, w)
+    jj = np.zeros((10, 10))
+    for k in range(u.shape[0]):
+        jac = np.zeros((10, 3))
+        for a in range(3):
+            du = np.zeros(3)
+            du[a] = 1e-4
+            jac[:, a] = (quadric.design(u[k] + du)[0] - quadric.design(u[k] - du)[0]) / 2e-4
+        jj += w[k] * jac @ jac.T
+    h = np.zeros((10, 10))
+    h[:, 9] += 3.0 * z[:, 8]
+    h[9, :] += 3.0 * z[:, 8]
+    assert np.max(np.abs(quadric.noise_information(z) - h - jj)) < 1e-6 * np.max(np.abs(jj))
+    sigma = 0.05
+    draws = np.array([quadric.information(u + sigma * rng.normal(size=u.shape), w)
+                      for _ in range(3000)])
+    bias = draws.mean(axis=0) - z
+    se = draws.std(axis=0) / math.sqrt(draws.shape[0])
+    assert np.max(np.abs(bias - sigma**2 * quadric.noise_information(z)) / (se + 1e-12)) < 5.0
+
+
+def test_noise_bias_removed_on_a_hemisphere():
+    """2 % noise on a hemisphere: the algebraic fit's O(sigma^2) bias moves the
+    centre by ~0.8 % of F (0.35 deg of heading); with the correction it is gone."""
+    for seed in range(2):
+        rng = np.random.default_rng(7 + seed)
+        rec = sim.hemisphere(20000, rng, distortion=sim.Distortion.random(rng, F_UT),
+                             noise_rel=0.02)
+        errs = {}
+        for rounds in (EstimatorConfig().noise_bias_rounds, 0):
+            cal = _run(rec.raw, config=EstimatorConfig(noise_bias_rounds=rounds)).calibration
+            off = np.linalg.solve(rec.distortion.k, cal.offset - rec.distortion.offset)
+            errs[rounds] = (sim.heading_error_deg(cal.offset, cal.matrix, rec).rms_deg,
+                            float(np.linalg.norm(off)) / F_UT)
+        (h_on, off_on), (h_off, off_off) = errs[2], errs[0]
+        assert h_on < 0.1 and off_on < 0.002, errs
+        assert h_off > 0.25 and off_off > 0.005, errs  # what the correction removes
