@@ -14,13 +14,11 @@ import os
 import time
 from dataclasses import dataclass
 
-import numpy as np
-
 from magsphere.pairing import History
 from magsphere.persistence import PersistError, load_calibration, save_calibration
 from online.config import EstimatorConfig
 from online.estimator import OnlineCalibrator
-from online.heading import magnetic_heading_deg_scalar, true_heading_deg
+from online.heading import magnetic_heading_deg_scalar, true_heading_deg_scalar
 from online.heading_filter import HeadingFilter, HeadingFilterConfig, yaw_rate
 from online.types import (
     AccelSample,
@@ -75,6 +73,8 @@ class VehiclePipeline:
             settings.estimator, field_strength=settings.field_strength, units=settings.units,
             convention=settings.convention, initial=initial,
         )
+        self._coef_of: Calibration | None = None  # the calibration self._coef is of
+        self._coef: tuple[tuple[float, ...], tuple[float, ...]] = ((), ())
         self._published: Calibration | None = initial  # a warm start is not a change
         self._announced: Calibration | None = None
         self._last_mag_t = -math.inf
@@ -165,8 +165,15 @@ class VehiclePipeline:
         if cal is None:
             return HeadingOutput(s.t_s, s.seq, None, None, None, state, None, units,
                                  acc is None)
-        c = cal.body_matrix @ (np.asarray(s.field) - cal.offset)
-        cx, cy, cz = float(c[0]), float(c[1]), float(c[2])
+        if cal is not self._coef_of:  # a new calibration: its numbers as Python floats
+            self._coef = _correction(cal)
+            self._coef_of = cal
+        (ox, oy, oz), (m00, m01, m02, m10, m11, m12, m20, m21, m22) = self._coef
+        fx, fy, fz = s.field
+        fx, fy, fz = fx - ox, fy - oy, fz - oz
+        cx = m00 * fx + m01 * fy + m02 * fz
+        cy = m10 * fx + m11 * fy + m12 * fz
+        cz = m20 * fx + m21 * fy + m22 * fz
         if acc is None:
             self.counters["level_assumed"] += 1
             heading = magnetic_heading_deg_scalar(cx, cy, cz)
@@ -181,7 +188,7 @@ class VehiclePipeline:
             heading = self._fuse(s.t_s, heading, unc, roll, pitch)
         true = None
         if self.settings.declination_deg is not None:
-            true = float(true_heading_deg(heading, self.settings.declination_deg))
+            true = true_heading_deg_scalar(heading, self.settings.declination_deg)
         return HeadingOutput(s.t_s, s.seq, heading, true, unc, state, (cx, cy, cz), units,
                              acc is None)
 
@@ -218,3 +225,11 @@ class VehiclePipeline:
                                 "resets": self.filter.resets,
                                 "bias_rad_s": self.filter.bias_rad_s}
         return d
+
+
+def _correction(cal: Calibration) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """(offset, body matrix row-major) of a calibration as Python floats: the
+    per-sample correction in pure Python costs a tenth of the numpy one on a
+    3-vector."""
+    m = cal.body_matrix
+    return (tuple(float(v) for v in cal.offset), tuple(float(v) for v in m.reshape(-1)))

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import logging
 import threading
 import time
@@ -35,13 +34,6 @@ def zenoh_settings(cfg: ServiceConfig) -> ZenohSettings:
         config_file=z.config_file or None,
         connect_timeout_ms=z.connect_timeout_ms if z.mode == "client" else None,
     )
-
-
-def compensated_json(out: HeadingOutput) -> bytes:
-    """Compensated-field payload: {"t", "seq", "field": [cx, cy, cz] | null, "units", "state"}."""
-    return json.dumps({"t": out.t_s, "seq": out.seq, "field": None if out.field is None
-                       else list(out.field), "units": out.units, "state": out.state},
-                      allow_nan=False).encode()
 
 
 class ZenohFrontend:
@@ -147,7 +139,7 @@ class ZenohFrontend:
         if self.encoding == "json":
             head.put(wire.heading_to_json(out))
             if comp is not None:
-                comp.put(compensated_json(out))
+                comp.put(wire.compensated_to_json(out))
         else:  # the binary heading frame carries the compensated field too
             payload = wire.encode_heading(out)
             head.put(payload)

@@ -222,6 +222,16 @@ def magnetic_heading_deg_scalar(
     return _wrap360_scalar(math.degrees(math.atan2(-h_y, h_x)))
 
 
+def true_heading_deg_scalar(magnetic_deg: float, declination_deg: float) -> float:
+    """One sample of :func:`true_heading_deg` in pure Python (deg, [0, 360)).
+
+    Raises ValueError on a non-finite input.
+    """
+    if not (math.isfinite(magnetic_deg) and math.isfinite(declination_deg)):
+        raise ValueError(f"not finite: magnetic {magnetic_deg!r}, declination {declination_deg!r}")
+    return _wrap360_scalar(magnetic_deg + declination_deg)
+
+
 def true_heading_deg(
     magnetic_deg: np.ndarray | float, declination_deg: np.ndarray | float
 ) -> np.ndarray | float:

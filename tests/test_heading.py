@@ -162,3 +162,16 @@ def test_bad_input_raises():
         true_heading_deg(10.0, math.nan)
     with pytest.raises(ValueError, match="index 1"):
         true_heading_deg(np.array([1.0, math.inf]), 0.0)
+
+
+def test_true_heading_scalar_matches_the_vectorised_one():
+    from online.heading import true_heading_deg_scalar
+
+    rng = np.random.default_rng(5)
+    for mag, dec in zip(rng.uniform(0, 360, 200), rng.uniform(-30, 30, 200), strict=True):
+        assert true_heading_deg_scalar(float(mag), float(dec)) == pytest.approx(
+            float(true_heading_deg(mag, dec)), abs=1e-9)
+    assert true_heading_deg_scalar(359.5, 1.0) == pytest.approx(0.5)
+    assert 0.0 <= true_heading_deg_scalar(-1e-17, 0.0) < 360.0
+    with pytest.raises(ValueError, match="not finite"):
+        true_heading_deg_scalar(float("nan"), 1.0)

@@ -845,3 +845,114 @@ def test_property_heading_round_trip(t, seq, h, th, u, state, fld, units, level)
     assert decode_heading(data) == out
     assert decode_any(data) == out
     assert heading_from_json(heading_to_json(out)) == out
+
+
+# --------------------------------------------------------------------------
+# fast paths (the service's hot path) against the strict decoders/encoders
+
+_json_values = st.one_of(
+    st.none(), st.booleans(), st.integers(-2**40, 2**40),
+    st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=4),
+    st.lists(st.one_of(st.integers(-5, 5), st.floats(allow_nan=False), st.booleans(),
+                       st.text(max_size=2)), max_size=4),
+)
+_mag_like = st.dictionaries(
+    st.sampled_from(["t", "seq", "field", "accel", "sensor_id", "extra", "t\"", "f"]),
+    _json_values, max_size=6,
+)
+
+
+def _strict(fn, *args):
+    try:
+        return ("ok", fn(*args))
+    except WireError as exc:
+        return ("error", str(exc))
+
+
+@settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(obj=_mag_like, dup=st.booleans(), spaced=st.booleans())
+def test_fast_json_decoder_agrees_with_the_strict_one(obj, dup, spaced):
+    """The fast path returns exactly what the strict decoder returns, or hands over
+    (None) -- in particular for every payload the strict decoder refuses."""
+    text = json.dumps(obj, separators=(", ", ": ") if spaced else (",", ":"))
+    if dup and obj:  # a duplicated key: json.loads would silently keep the last one
+        k = next(iter(obj))
+        text = text[:-1] + ("," if len(obj) else "") + json.dumps(k) + ":1}"
+    data = text.encode()
+    strict = _strict(wire._vec_from_json_strict, wire.KIND_MAG, data)
+    fast = wire._vec_from_json_fast(wire.KIND_MAG, data)
+    if strict[0] == "error":
+        assert fast is None, (text, strict)
+    elif fast is not None:
+        assert fast == strict[1]
+    via_service = _strict(wire.decode_payload, "mag", data, ENCODING_JSON)
+    assert via_service == strict
+
+
+def test_fast_json_decoder_takes_the_common_frame():
+    m = MagSample(1.5, 7, (12.25, -3.5, 40.0), 3)
+    assert wire._vec_from_json_fast(wire.KIND_MAG, wire.mag_to_json(m)) == m
+    # and refuses what it must not take silently
+    dup = b'{"t":1.5,"seq":7,"seq":8,"field":[1,2,3]}'
+    assert wire._vec_from_json_fast(wire.KIND_MAG, dup) is None
+    with pytest.raises(WireError, match="duplicate key"):
+        wire.decode_payload("mag", dup, ENCODING_JSON)
+    for bad in (b'{"t":NaN,"seq":1,"field":[1,2,3]}', b'{"t":1e999,"seq":1,"field":[1,2,3]}',
+                b'{"t":1,"seq":true,"field":[1,2,3]}', b'{"t":1,"seq":1,"field":[1,2,3,4]}'):
+        assert wire._vec_from_json_fast(wire.KIND_MAG, bad) is None
+        with pytest.raises(WireError):
+            wire.decode_payload("mag", bad, ENCODING_JSON)
+
+
+@settings(max_examples=300, deadline=None)
+@given(t=st.floats(allow_nan=True, allow_infinity=True), seq=st.integers(0, 2**32 - 1),
+       xyz=st.tuples(*[st.floats(allow_nan=True, allow_infinity=True, width=32)] * 3),
+       sid=st.integers(0, 2**16 - 1), version=st.sampled_from([WIRE_VERSION, 2]))
+def test_fast_binary_decoder_agrees_with_the_strict_one(t, seq, xyz, sid, version):
+    b = bytearray(struct.pack("<2sBBdIHfff", b"MS", WIRE_VERSION, 1, t, seq, sid, *xyz))
+    b[2] = version
+    data = bytes(b)
+    strict = _strict(wire.decode_mag, data)
+    assert _strict(wire.decode_payload, "mag", data, wire.binary_encoding("mag")) == strict
+    assert _strict(wire.decode_payload, "mag", data, None) == strict
+    fast = wire._decode_vec_fast(wire.KIND_MAG, data)
+    assert fast is None if strict[0] == "error" else fast in (None, strict[1])
+
+
+_out_values = st.one_of(st.none(), st.floats(allow_nan=True, allow_infinity=True),
+                        st.floats(-400, 400), st.integers(-3, 3))
+
+
+@settings(max_examples=400, deadline=None)
+@given(t=st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(0, 9)),
+       seq=st.integers(-1, 2**32), h=_out_values, th=_out_values, u=_out_values,
+       field=st.one_of(st.none(), st.tuples(*[_out_values] * 3),
+                       st.tuples(st.floats(-1e3, 1e3), st.floats(-1e3, 1e3))),
+       state=st.sampled_from(["accepted", "collecting", "bogus"]),
+       units=st.sampled_from(["uT", "raw", "nT", "furlong", ""]), level=st.booleans())
+def test_fast_heading_encoders_agree_with_the_strict_ones(t, seq, h, th, u, field, state,
+                                                          units, level):
+    out = HeadingOutput(t, seq, h, th, u, state, field, units, level)
+    strict = _strict(wire._encode_heading_strict, out)
+    fast = wire._encode_heading_fast(out)
+    if strict[0] == "error":
+        assert fast is None
+    elif fast is not None:
+        assert fast == strict[1]
+    assert _strict(wire.encode_heading, out) == strict
+    strict_json = _strict(wire._heading_to_json_strict, out)
+    fast_json = wire._heading_json_fast(out)
+    if strict_json[0] == "error":
+        assert fast_json is None
+    elif fast_json is not None:  # same document (the spacing may differ)
+        assert json.loads(fast_json) == json.loads(strict_json[1])
+    # the compensated form: the heading's t, seq, field, units and state, or an error
+    # when one of those cannot be written
+    part = HeadingOutput(t, seq, None, None, None, state, field, units, level)
+    strict_part = _strict(wire._heading_to_json_strict, part)
+    comp = _strict(wire.compensated_to_json, out)
+    assert comp[0] == strict_part[0]
+    if comp[0] == "ok":
+        full = json.loads(strict_part[1])
+        assert json.loads(comp[1]) == {k: full[k] for k in ("t", "seq", "field", "units",
+                                                             "state")}

@@ -306,6 +306,30 @@ def _encode_vec(kind: int, sample: Any) -> bytes:
     return _HEADER.pack(MAGIC, WIRE_VERSION, kind) + _VEC_BODY.pack(t, seq, sid, x, y, z)
 
 
+_VEC_FRAME = struct.Struct("<2sBBdIHfff")  # header + vector body, in one unpack
+_VEC_HEADS = {  # kind -> (magic, version, kind) of a current-version frame
+    k: (MAGIC, WIRE_VERSION, k) for k in (KIND_MAG, KIND_ACCEL, KIND_GYRO)
+}
+
+
+def _decode_vec_fast(kind: int, data: Any) -> Any:
+    """The common case of a binary vector frame (bytes, exact size, current version,
+    finite values) in one unpack, or None: the strict path then decodes it or words
+    the error."""
+    if type(data) is not bytes or len(data) != _VEC_FRAME.size:
+        return None
+    magic, version, got, t, seq, sid, x, y, z = _VEC_FRAME.unpack(data)
+    if (magic, version, got) != _VEC_HEADS[kind] or not (
+        math.isfinite(t) and math.isfinite(x) and math.isfinite(y) and math.isfinite(z)
+    ):
+        return None
+    cls = _VEC_KINDS[kind][0]
+    try:
+        return cls(t, seq, (x, y, z), sid)
+    except InvalidSample:
+        return None
+
+
 def _decode_vec(kind: int, b: bytes) -> Any:
     cls, attr = _VEC_KINDS[kind]
     ctx = f"{_KIND_NAMES[kind]} frame"
@@ -355,9 +379,62 @@ def _units_code(units: str) -> int:
     return _UNITS_ALIASES.get(units, UNITS_OTHER)
 
 
+_HEADING_FRAME = struct.Struct("<2sBBdIBBffffffB")  # header + heading body, one pack
+
+
+def _opt_f(v: Any, flag: int) -> tuple[float, int] | None:
+    """(value, flag) of an optional finite float; (NaN, 0) for None; None otherwise."""
+    if v is None:
+        return math.nan, 0
+    if type(v) is float and math.isfinite(v):
+        return v, flag
+    return None
+
+
+def _encode_heading_fast(out: HeadingOutput) -> bytes | None:
+    """The common case of :func:`encode_heading` in one pack, or None (strict path)."""
+    if type(out) is not HeadingOutput:
+        return None
+    t, seq = out.t_s, out.seq
+    state, units = STATE_CODES.get(out.state), UNITS_CODES.get(out.units)
+    if (type(t) is not float or not math.isfinite(t) or type(seq) is not int
+            or not 0 <= seq <= _UINT32_MAX or state is None or units is None):
+        return None
+    h = _opt_f(out.heading_deg, FLAG_HEADING_VALID)
+    th = _opt_f(out.true_heading_deg, FLAG_TRUE_HEADING_VALID)
+    u = _opt_f(out.uncertainty_deg, FLAG_UNCERTAINTY_VALID)
+    if h is None or th is None or u is None:
+        return None
+    f = out.field
+    if f is None:
+        cx = cy = cz = math.nan
+        flags = 0
+    else:
+        if type(f) is not tuple or len(f) != 3:
+            return None
+        cx, cy, cz = f
+        if not (type(cx) is float and type(cy) is float and type(cz) is float
+                and math.isfinite(cx) and math.isfinite(cy) and math.isfinite(cz)):
+            return None
+        flags = FLAG_FIELD_VALID
+    flags |= h[1] | th[1] | u[1] | (FLAG_LEVEL_ASSUMED if out.level_assumed is True else 0)
+    if out.level_assumed not in (True, False):
+        return None
+    try:
+        return _HEADING_FRAME.pack(MAGIC, WIRE_VERSION, KIND_HEADING, t, seq, flags, state,
+                                   h[0], th[0], u[0], cx, cy, cz, units)
+    except (OverflowError, struct.error):  # beyond float32: the strict path says which
+        return None
+
+
 def encode_heading(out: HeadingOutput) -> bytes:
     """Binary frame (43 bytes) of a heading output. Absent values are written as NaN
     with their valid flag clear; units other than raw/uT/nT/G/mG become code 255."""
+    fast = _encode_heading_fast(out)
+    return fast if fast is not None else _encode_heading_strict(out)
+
+
+def _encode_heading_strict(out: HeadingOutput) -> bytes:
     ctx = "encode_heading"
     _check_type(out, HeadingOutput, ctx)
     t = _enc_float(out.t_s, ctx, "t_s")
@@ -555,7 +632,48 @@ def _vec_to_json(kind: int, sample: Any) -> bytes:
     return _dumps(obj)
 
 
+def _vec_from_json_fast(kind: int, data: Any) -> Any:
+    """The common case of :func:`_vec_from_json` at a third of its cost, or None.
+
+    Plain ``json.loads`` (C, no per-object hook) and exact type checks. None sends
+    the payload to the strict path, which decodes it or words the error: anything
+    not plainly valid (a duplicate key, a string value, an escaped quote: the number
+    of '"' is then not twice the number of keys; NaN/Infinity or 1e999: not finite;
+    bool, negative or huge integers; not UTF-8; too large).
+    """
+    try:
+        text = data.decode("utf-8") if type(data) is bytes else data
+        if type(text) is not str or len(text) > MAX_PAYLOAD:
+            return None
+        obj = json.loads(text)
+        if type(obj) is not dict or text.count('"') != 2 * len(obj):
+            return None
+        cls, attr = _VEC_KINDS[kind]
+        t, seq, vec, sid = obj.get("t"), obj.get("seq"), obj.get(attr), obj.get("sensor_id", 0)
+        if (type(seq) is not int or not 0 <= seq <= _UINT32_MAX or type(sid) is not int
+                or not 0 <= sid <= _UINT16_MAX or type(vec) is not list or len(vec) != 3):
+            return None
+        x, y, z = vec
+        if not (type(t) in _JSON_NUMBER_TYPES and type(x) in _JSON_NUMBER_TYPES
+                and type(y) in _JSON_NUMBER_TYPES and type(z) in _JSON_NUMBER_TYPES):
+            return None
+        t, x, y, z = float(t), float(x), float(y), float(z)
+        if not (math.isfinite(t) and math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+            return None
+        return cls(t, seq, (x, y, z), sid)
+    except (ValueError, OverflowError, RecursionError, InvalidSample):
+        return None
+
+
+_JSON_NUMBER_TYPES = (float, int)  # exact types: bool (a subclass of int) is not a number
+
+
 def _vec_from_json(kind: int, data: Any) -> Any:
+    fast = _vec_from_json_fast(kind, data)
+    return fast if fast is not None else _vec_from_json_strict(kind, data)
+
+
+def _vec_from_json_strict(kind: int, data: Any) -> Any:
     cls, attr = _VEC_KINDS[kind]
     ctx = f"{_KIND_NAMES[kind]} JSON"
     obj = _json_object(data, ctx)
@@ -599,8 +717,8 @@ def gyro_from_json(data: bytes | str) -> GyroSample:
     return _vec_from_json(KIND_GYRO, data)
 
 
-def _jnum(v: Any) -> str | None:
-    """JSON text of a finite float/int (None for None); raises ValueError otherwise."""
+def _jnum(v: Any) -> str:
+    """JSON text of a finite float (``null`` for None); raises ValueError otherwise."""
     if v is None:
         return "null"
     if type(v) is float and math.isfinite(v):
@@ -608,38 +726,82 @@ def _jnum(v: Any) -> str | None:
     raise ValueError
 
 
+#: JSON text of the usual units strings (json.dumps costs more than the rest of a frame).
+_UNITS_JSON: dict[str, str] = {u: json.dumps(u) for u in (*UNITS_CODES, "other")}
+
+
+def _fast_common(out: HeadingOutput) -> tuple[str, str, str] | None:
+    """(t, field, units) JSON texts of a well-formed output, or None (strict path)."""
+    if type(out) is not HeadingOutput or type(out.seq) is not int or not (
+        0 <= out.seq <= _UINT32_MAX
+    ) or out.state not in STATE_CODES or type(out.units) is not str or not out.units:
+        return None
+    t = out.t_s
+    if type(t) is not float or not math.isfinite(t):
+        return None
+    f = out.field
+    if f is not None and (type(f) is not tuple or len(f) != 3):
+        return None
+    if f is None:
+        fld = "null"
+    else:
+        x, y, z = f
+        if not (type(x) is float and type(y) is float and type(z) is float
+                and math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+            return None
+        fld = f"[{x!r}, {y!r}, {z!r}]"
+    units = _UNITS_JSON.get(out.units) or json.dumps(out.units)
+    return repr(t), fld, units
+
+
 def _heading_json_fast(out: HeadingOutput) -> bytes | None:
     """The common case of :func:`heading_to_json` without the generic encoder."""
     try:
-        if type(out) is not HeadingOutput or type(out.seq) is not int or not (
-            0 <= out.seq <= _UINT32_MAX
-        ) or out.state not in STATE_CODES or type(out.units) is not str or not out.units:
+        common = _fast_common(out)
+        if common is None:
             return None
-        if out.field is None:
-            fld = "null"
-        else:
-            x, y, z = out.field
-            fld = f"[{_jnum(x)}, {_jnum(y)}, {_jnum(z)}]"
-        t = float(out.t_s)
-        if not math.isfinite(t):
-            return None
-        units = json.dumps(out.units)
+        t, fld, units = common
         return (
-            f'{{"t": {t!r}, "seq": {out.seq}, "heading_deg": {_jnum(out.heading_deg)}, '
+            f'{{"t": {t}, "seq": {out.seq}, "heading_deg": {_jnum(out.heading_deg)}, '
             f'"true_heading_deg": {_jnum(out.true_heading_deg)}, '
             f'"uncertainty_deg": {_jnum(out.uncertainty_deg)}, "state": "{out.state}", '
             f'"field": {fld}, "units": {units}, '
             f'"level_assumed": {"true" if out.level_assumed else "false"}}}'
         ).encode()
-    except (ValueError, TypeError):
+    except (ValueError, TypeError, IndexError):
         return None
+
+
+def compensated_to_json(out: HeadingOutput) -> bytes:
+    """Compensated-field JSON form: ``{"t", "seq", "field": [cx, cy, cz] | null,
+    "units", "state"}`` (the field in ``units``, body frame FRD)."""
+    try:
+        common = _fast_common(out)
+    except (ValueError, TypeError, IndexError):
+        common = None
+    if common is not None:
+        t, fld, units = common
+        return (f'{{"t": {t}, "seq": {out.seq}, "field": {fld}, "units": {units}, '
+                f'"state": "{out.state}"}}').encode()
+    ctx = "compensated_to_json"
+    _check_type(out, HeadingOutput, ctx)
+    return _dumps({
+        "t": _enc_float(out.t_s, ctx, "t_s"),
+        "seq": _enc_uint(out.seq, ctx, "seq", _UINT32_MAX),
+        "field": None if out.field is None else list(_enc_vec(out.field, ctx, "field",
+                                                              f32=False)),
+        "units": _enc_units(out.units, ctx),
+        "state": _enc_state(out.state, ctx),
+    })
 
 
 def heading_to_json(out: HeadingOutput) -> bytes:
     """The heading JSON form of CONVENTIONS.md, plus the extra key "level_assumed"."""
     fast = _heading_json_fast(out)
-    if fast is not None:
-        return fast
+    return fast if fast is not None else _heading_to_json_strict(out)
+
+
+def _heading_to_json_strict(out: HeadingOutput) -> bytes:
     ctx = "heading_to_json"
     _check_type(out, HeadingOutput, ctx)
     fld = None if out.field is None else list(_enc_vec(out.field, ctx, "field", f32=False))
@@ -728,6 +890,14 @@ def _form(data: bytes, encoding: Any, ctx: str) -> str:
     )
 
 
+#: Encodings seen on the wire -> "json" | "binary" (the hot path of decode_payload).
+_FORMS: dict[str | None, str] = {
+    ENCODING_JSON: "json", "text/json": "json", ENCODING_BINARY: "binary",
+    "application/octet-stream": "binary",
+    **{binary_encoding(k): "binary" for k in (KIND_MAG, KIND_ACCEL, KIND_GYRO)},
+}
+
+
 def decode_payload(
     kind: int | str, data: bytes, encoding: str | None = None
 ) -> MagSample | AccelSample | GyroSample | HeadingOutput:
@@ -738,6 +908,15 @@ def decode_payload(
     encoding) sniffed: magic b"MS" is binary, a first non-blank "{" is JSON.
     """
     k = _kind_code(kind)
+    form = None
+    if type(data) is bytes:
+        form = _FORMS.get(encoding)
+        if form is None and encoding is None:  # sniffed, as below
+            form = "binary" if data[:2] == MAGIC else "json" if data[:1] == b"{" else None
+    if form is not None and k != KIND_HEADING:  # the hot path: a known encoding
+        fast = (_vec_from_json_fast if form == "json" else _decode_vec_fast)(k, data)
+        if fast is not None:
+            return fast
     ctx = f"{_KIND_NAMES[k]} payload"
     if isinstance(data, str):
         return _JSON_DECODERS[k](data)
