@@ -124,12 +124,17 @@ class Child:
 
     def final_counters(self) -> dict:
         """received/used/dropped from the service's last log line (after stop())."""
+        out: dict = {}
         for line in reversed(self.log_path.read_text(errors="replace").splitlines()):
+            m = re.search(r"in-service latency .*: p50 ([\d.]+) ms, p99 ([\d.]+) ms", line)
+            if m and "service_p50_ms" not in out:
+                out["service_p50_ms"], out["service_p99_ms"] = float(m.group(1)), float(m.group(2))
             m = re.search(r"stopped: received (\d+), used (\d+), dropped (\{.*\})", line)
             if m:
-                return {"received": int(m.group(1)), "used": int(m.group(2)),
-                        "dropped": ast.literal_eval(m.group(3))}
-        return {}
+                out.update({"received": int(m.group(1)), "used": int(m.group(2)),
+                            "dropped": ast.literal_eval(m.group(3))})
+                return out
+        return out
 
     def stop(self) -> int:
         """SIGTERM, then SIGKILL after 10 s; the exit code."""
@@ -518,6 +523,15 @@ def bench_fleet(tmp: Path, quick: bool, encoding: str, port0: int,
 # ------------------------------------------------------------------ report
 def report(lat: list[LatencyResult], thr: list[ThroughputResult], fleet: list[FleetResult],
            fleet_encoding: str) -> None:
+    if lat:
+        report_latency(lat)
+    if thr:
+        report_throughput(thr)
+    if fleet:
+        report_fleet(fleet, fleet_encoding)
+
+
+def report_latency(lat: list[LatencyResult]) -> None:
     print("### (a) latency: raw frame published -> heading received (500 Hz, raw + accel, "
           f"after {LATENCY_WARMUP} warm-up samples)\n")
     rows = []
@@ -532,6 +546,8 @@ def report(lat: list[LatencyResult], thr: list[ThroughputResult], fleet: list[Fl
     print(f"\nTarget p99 < {TARGET_P99_MS:g} ms: "
           f"{'met' if worst < TARGET_P99_MS else 'NOT met'} (worst service p99 {fmt(worst)} ms)\n")
 
+
+def report_throughput(thr: list[ThroughputResult]) -> None:
     print("### (b) throughput: raw frames as fast as possible (publisher BLOCK)\n")
     rows = []
     for r in thr:
@@ -545,6 +561,8 @@ def report(lat: list[LatencyResult], thr: list[ThroughputResult], fleet: list[Fl
     print(f"\nTarget >= {TARGET_FPS} frames/s: {'met' if best >= TARGET_FPS else 'NOT met'} "
           f"(best {fmt(best)} headings/s)\n")
 
+
+def report_fleet(fleet: list[FleetResult], fleet_encoding: str) -> None:
     print(f"### (c) fleet: K vehicles at 50 Hz each, spread over 20 ms ({fleet_encoding})\n")
     rows = []
     ok = 0
@@ -554,12 +572,19 @@ def report(lat: list[LatencyResult], thr: list[ThroughputResult], fleet: list[Fl
         rows.append([r.vehicles, r.sent, fmt(r.send_rate), r.received, f"{frac:.4f}",
                      fmt(ms(r.lat_ns, 50)), fmt(p99),
                      fmt(float(r.lat_ns.max()) / 1e6 if len(r.lat_ns) else float("nan")),
-                     fmt(r.late_s * 1e3), fmt(r.join_ms), r.counters.get("dropped") or "none"])
+                     fmt(r.late_s * 1e3), fmt(r.join_ms),
+                     fmt(r.counters.get("service_p50_ms", float("nan"))),
+                     fmt(r.counters.get("service_p99_ms", float("nan"))),
+                     r.counters.get("dropped") or "none"])
         if frac >= 0.999 and p99 < TARGET_P99_MS:
             ok = max(ok, r.vehicles)
     print(table(["vehicles", "frames sent", "sent/s", "headings received", "received fraction",
                  "p50 ms", "p99 ms", "max ms", "publisher late max ms", "join max ms",
-                 "service dropped"], rows))
+                 "in-service p50 ms", "in-service p99 ms", "service dropped"], rows))
+    print("\nin-service: from the service's transport callback to the heading handed to "
+          "Zenoh, over the last 8192 headings (the service's own figure, status keys "
+          "latency_p50_ms/latency_p99_ms); the rest of the end-to-end figure is Zenoh, "
+          "the publisher and this process's subscriber on the same two cores.")
     print(f"\nTarget >= {TARGET_VEHICLES} vehicles at 50 Hz (all received, p99 < "
           f"{TARGET_P99_MS:g} ms): {'met' if ok >= TARGET_VEHICLES else 'NOT met'} "
           f"(largest K meeting it: {ok or 'none'})")
@@ -574,6 +599,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--fleet-encoding", choices=("json", "binary"), default="json")
     parser.add_argument("--vehicles", type=int, nargs="*", default=None,
                         help="fleet sizes for (c) (default 50 100 200 300; --quick 50 200)")
+    parser.add_argument("--only", choices=("latency", "throughput", "fleet"), nargs="*",
+                        default=None, help="run only these parts (default: all three)")
     parser.add_argument("--echo-child", type=int, default=None, help=argparse.SUPPRESS)
     parser.add_argument("--publisher-child", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -599,9 +626,12 @@ def main(argv: list[str] | None = None) -> int:
         state.mkdir()
         for v in ["bench"] + [f"veh-{j:04d}" for j in range(max(counts))]:
             save_calibration(str(state / f"{v}.calibration.json"), cal)
-        lat = bench_latency(tmp, args.quick, encodings)
-        thr = bench_throughput(tmp, args.quick, encodings, PORT_BASE + 10)
-        fleet = bench_fleet(tmp, args.quick, args.fleet_encoding, PORT_BASE + 20, counts)
+        parts = set(args.only or ("latency", "throughput", "fleet"))
+        lat = bench_latency(tmp, args.quick, encodings) if "latency" in parts else []
+        thr = (bench_throughput(tmp, args.quick, encodings, PORT_BASE + 10)
+               if "throughput" in parts else [])
+        fleet = (bench_fleet(tmp, args.quick, args.fleet_encoding, PORT_BASE + 20, counts)
+                 if "fleet" in parts else [])
     report(lat, thr, fleet, args.fleet_encoding)
     return 0
 

@@ -8,7 +8,7 @@ import signal
 import sys
 import threading
 
-from magsphere.service import Service, declination_for
+from magsphere.service import LATENCY_WINDOW, Service, declination_for
 from magsphere.service_config import ENCODINGS, apply_flags, load_service_config
 from online.config import ConfigError
 
@@ -51,6 +51,7 @@ def main(args: argparse.Namespace) -> int:
     except (ConfigError, ValueError) as exc:
         sys.stderr.write(f"magsphere run: {exc}\n")
         return 2
+    sys.setswitchinterval(cfg.service.gil_switch_interval_s)
     service = Service(cfg, declination_deg=declination)
     try:
         if cfg.service.transport == "zenoh":
@@ -96,4 +97,8 @@ def main(args: argparse.Namespace) -> int:
         st = service.status()
         log.info("stopped: received %d, used %d, dropped %s", st["received"], st["used"],
                  st["dropped"])
+        if st["latency_p99_ms"] is not None:
+            log.info("in-service latency of the last %d headings: p50 %.3f ms, p99 %.3f ms, "
+                     "max %.3f ms", min(service._latency_n, LATENCY_WINDOW),
+                     st["latency_p50_ms"], st["latency_p99_ms"], st["latency_max_ms"])
     return 0

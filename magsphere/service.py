@@ -54,6 +54,10 @@ MAX_HELD = 1000
 #: Most accelerometer (and gyro) samples kept ahead of a vehicle's raw stream.
 MAX_AHEAD = 2000
 
+#: Raw frames whose in-service latency (arrival at the transport callback to the
+#: heading handed to the sinks) the status keeps for its p50/p99 (the most recent).
+LATENCY_WINDOW = 8192
+
 #: Time (s) one call of Service.periodic may spend on status messages and writes
 #: before it lets the queued frames through (at least one vehicle per call).
 PERIODIC_BUDGET_S = 0.001
@@ -147,6 +151,9 @@ class Service:
         self._expect_accel = cfg.zenoh.accel if cfg.service.transport == "zenoh" else True
         self._t_start = time.monotonic()
         self.stop_event = threading.Event()
+        # in-service latency (ns) of the last LATENCY_WINDOW headings, a ring
+        self._latency_ns = np.zeros(LATENCY_WINDOW, dtype=np.int64)
+        self._latency_n = 0
 
     # -------------------------------------------------------------- intake
     def submit(self, frame: Frame) -> None:
@@ -222,7 +229,12 @@ class Service:
                 self._dropped("too_many_vehicles")
                 return None
             arrived = f.received_ns * 1e-9 if f.received_ns else time.monotonic()
-            return self._dispatch(p, f.vehicle, sample, arrived)
+            out = self._dispatch(p, f.vehicle, sample, arrived)
+            if out is not None and f.received_ns:
+                self._latency_ns[self._latency_n % LATENCY_WINDOW] = (
+                    time.monotonic_ns() - f.received_ns)
+                self._latency_n += 1
+            return out
         except InvalidSample as exc:
             self._dropped(f"invalid_{f.kind}")
             log.debug("invalid %s sample: %s", f.kind, exc)
@@ -416,10 +428,23 @@ class Service:
             "mag_hold_timeouts": self.counters["mag_hold_timeouts"],
             "mag_waiting": sum(len(h) for h in list(self._held.values())),
             "rate_hz": received / up if up > 0 else 0.0,
+            **self.latency_ms(),
         }
         if vehicle is not None and vehicle in self.vehicles:
             d["vehicle"] = self.vehicles[vehicle].status()
         return d
+
+    def latency_ms(self) -> dict[str, float | None]:
+        """p50/p99/max (ms) of the in-service latency of the last LATENCY_WINDOW raw
+        frames answered at once (transport callback to the heading handed to the sinks;
+        frames held for their accelerometer sample are not counted)."""
+        n = min(self._latency_n, LATENCY_WINDOW)
+        if n == 0:
+            return {"latency_p50_ms": None, "latency_p99_ms": None, "latency_max_ms": None}
+        lat = self._latency_ns[:n] / 1e6
+        p50, p99 = np.percentile(lat, [50, 99])
+        return {"latency_p50_ms": float(p50), "latency_p99_ms": float(p99),
+                "latency_max_ms": float(lat.max())}
 
     def periodic(self) -> None:
         """Status messages and deferred persistence, once per vehicle every status_period_s.

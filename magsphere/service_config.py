@@ -68,6 +68,11 @@ class ServiceSection:
     #: the streams arrive out of order (Zenoh delivers each key on its own thread);
     #: 0 = never wait (the latest accelerometer sample already in is used).
     reorder_window_s: float = 0.25
+    #: Python's thread switch interval (s, ``sys.setswitchinterval``) in the service
+    #: process. The transport threads and the processing thread share the GIL; with
+    #: Python's 5 ms default a frame can wait up to 5 ms for a busy thread to let go,
+    #: which alone breaks a 2 ms latency budget under load. In [1e-5, 0.1].
+    gil_switch_interval_s: float = 0.0005
 
     def __post_init__(self) -> None:
         bad = any(c in self.vehicle for c in "/?#$ ") or (
@@ -85,6 +90,10 @@ class ServiceSection:
         if not (math.isfinite(self.reorder_window_s) and 0 <= self.reorder_window_s <= 1.0):
             raise ConfigError(f"service.reorder_window_s: must be in [0, 1] s, got "
                               f"{self.reorder_window_s!r}")
+        if not (math.isfinite(self.gil_switch_interval_s)
+                and 1e-5 <= self.gil_switch_interval_s <= 0.1):
+            raise ConfigError(f"service.gil_switch_interval_s: must be in [1e-05, 0.1] s, got "
+                              f"{self.gil_switch_interval_s!r}")
         for name in ("queue_size", "max_vehicles"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"service.{name}: must be >= 1, got {getattr(self, name)!r}")

@@ -46,7 +46,7 @@ from magsphere.service_config import (
     load_service_config,
 )
 from online import OnlineCalibrator
-from online.config import EstimatorConfig
+from online.config import ConfigError, EstimatorConfig
 from online.types import AccelSample, Calibration, HeadingOutput, MagSample
 from transport import wire
 from transport.can_io import CanCodec, CanSettings, samples_from_log
@@ -541,6 +541,32 @@ def test_raw_samples_do_not_wait_for_a_stream_with_other_timestamps() -> None:
         assert svc.counters["mag_held"] <= 1, offset  # before the period is known
         assert svc.counters["mag_hold_timeouts"] == 0, offset
         assert len(sink.outs) == len(drive.rec)
+
+
+def test_status_reports_the_in_service_latency() -> None:
+    """Frames stamped at arrival (as the transports do): the status carries p50/p99/max
+    of arrival -> heading handed to the sinks, over the last LATENCY_WINDOW headings."""
+    import time as _time
+
+    from magsphere.service import LATENCY_WINDOW
+
+    svc, sink = _order_service(window=0.0)
+    assert svc.status()["latency_p99_ms"] is None  # nothing answered yet
+    drive = simulate.make_drive("level", 200, 8)
+    for i in range(len(drive.rec)):
+        m, a, _ = simulate.samples_at(drive, i)
+        svc.process(Frame("accel", "o", a, None, _time.monotonic_ns()))
+        svc.process(Frame("mag", "o", m, None, _time.monotonic_ns() - 3_000_000))  # 3 ms ago
+    st = svc.status()
+    assert len(sink.outs) == 200
+    assert 3.0 <= st["latency_p50_ms"] <= st["latency_p99_ms"] <= st["latency_max_ms"] < 1000
+    assert LATENCY_WINDOW >= 1000
+
+
+@pytest.mark.parametrize("value", [0.0, 0.5, float("nan")])
+def test_impossible_gil_switch_interval_is_refused(value) -> None:
+    with pytest.raises(ConfigError, match="service.gil_switch_interval_s"):
+        ServiceSection(gil_switch_interval_s=value)
 
 
 def test_held_raw_samples_are_used_when_the_wait_runs_out() -> None:
