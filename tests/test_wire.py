@@ -148,7 +148,7 @@ def raises_wire(fn, *args, match: str | None = None) -> WireError:
 # module hygiene
 
 
-def test_wire_imports_only_stdlib_numpy_and_online():
+def test_wire_imports_only_stdlib_numpy_orjson_and_online():
     src = pathlib.Path(wire.__file__).read_text()
     roots = set()
     for node in ast.walk(ast.parse(src)):
@@ -157,7 +157,7 @@ def test_wire_imports_only_stdlib_numpy_and_online():
         elif isinstance(node, ast.ImportFrom) and node.module:
             roots.add(node.module.split(".")[0])
     allowed = {"__future__", "enum", "json", "math", "numbers", "operator", "struct", "typing",
-               "numpy", "online"}
+               "numpy", "orjson", "online"}
     assert roots <= allowed, roots - allowed  # in particular no pickle, zenoh or can
     calls = {n.func.id for n in ast.walk(ast.parse(src))
              if isinstance(n, ast.Call) and isinstance(n.func, ast.Name)}

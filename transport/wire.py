@@ -27,6 +27,8 @@ import operator
 import struct
 from typing import Any
 
+import orjson
+
 from online.record import FORMAT as CALIBRATION_FORMAT
 from online.record import from_record, to_record
 from online.types import (
@@ -633,20 +635,19 @@ def _vec_to_json(kind: int, sample: Any) -> bytes:
 
 
 def _vec_from_json_fast(kind: int, data: Any) -> Any:
-    """The common case of :func:`_vec_from_json` at a third of its cost, or None.
+    """The common case of :func:`_vec_from_json` at a fifth of its cost, or None.
 
-    Plain ``json.loads`` (C, no per-object hook) and exact type checks. None sends
+    ``orjson.loads`` (C, strict JSON) and exact type checks. None sends
     the payload to the strict path, which decodes it or words the error: anything
     not plainly valid (a duplicate key, a string value, an escaped quote: the number
     of '"' is then not twice the number of keys; NaN/Infinity or 1e999: not finite;
     bool, negative or huge integers; not UTF-8; too large).
     """
     try:
-        text = data.decode("utf-8") if type(data) is bytes else data
-        if type(text) is not str or len(text) > MAX_PAYLOAD:
+        if type(data) is not bytes or len(data) > MAX_PAYLOAD:
             return None
-        obj = json.loads(text)
-        if type(obj) is not dict or text.count('"') != 2 * len(obj):
+        obj = orjson.loads(data)  # strict RFC 8259: no NaN/Infinity, valid UTF-8 only
+        if type(obj) is not dict or data.count(b'"') != 2 * len(obj):
             return None
         cls, attr = _VEC_KINDS[kind]
         t, seq, vec, sid = obj.get("t"), obj.get("seq"), obj.get(attr), obj.get("sensor_id", 0)
@@ -661,7 +662,7 @@ def _vec_from_json_fast(kind: int, data: Any) -> Any:
         if not (math.isfinite(t) and math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
             return None
         return cls(t, seq, (x, y, z), sid)
-    except (ValueError, OverflowError, RecursionError, InvalidSample):
+    except (ValueError, OverflowError, RecursionError, InvalidSample):  # JSONDecodeError too
         return None
 
 
@@ -717,72 +718,50 @@ def gyro_from_json(data: bytes | str) -> GyroSample:
     return _vec_from_json(KIND_GYRO, data)
 
 
-def _jnum(v: Any) -> str:
-    """JSON text of a finite float (``null`` for None); raises ValueError otherwise."""
-    if v is None:
-        return "null"
-    if type(v) is float and math.isfinite(v):
-        return repr(v)
-    raise ValueError
+def _finite_or_none(v: Any) -> bool:
+    return v is None or (type(v) is float and math.isfinite(v))
 
 
-#: JSON text of the usual units strings (json.dumps costs more than the rest of a frame).
-_UNITS_JSON: dict[str, str] = {u: json.dumps(u) for u in (*UNITS_CODES, "other")}
-
-
-def _fast_common(out: HeadingOutput) -> tuple[str, str, str] | None:
-    """(t, field, units) JSON texts of a well-formed output, or None (strict path)."""
+def _fast_common(out: HeadingOutput) -> bool:
+    """True when every value of ``out`` can go to orjson as is: exact types, finite
+    floats (orjson would write NaN as null), a known state; else the strict path."""
     if type(out) is not HeadingOutput or type(out.seq) is not int or not (
         0 <= out.seq <= _UINT32_MAX
     ) or out.state not in STATE_CODES or type(out.units) is not str or not out.units:
-        return None
+        return False
     t = out.t_s
     if type(t) is not float or not math.isfinite(t):
-        return None
+        return False
     f = out.field
-    if f is not None and (type(f) is not tuple or len(f) != 3):
-        return None
     if f is None:
-        fld = "null"
-    else:
-        x, y, z = f
-        if not (type(x) is float and type(y) is float and type(z) is float
-                and math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
-            return None
-        fld = f"[{x!r}, {y!r}, {z!r}]"
-    units = _UNITS_JSON.get(out.units) or json.dumps(out.units)
-    return repr(t), fld, units
+        return True
+    if type(f) is not tuple or len(f) != 3:
+        return False
+    x, y, z = f
+    return (type(x) is float and type(y) is float and type(z) is float
+            and math.isfinite(x) and math.isfinite(y) and math.isfinite(z))
 
 
 def _heading_json_fast(out: HeadingOutput) -> bytes | None:
-    """The common case of :func:`heading_to_json` without the generic encoder."""
-    try:
-        common = _fast_common(out)
-        if common is None:
-            return None
-        t, fld, units = common
-        return (
-            f'{{"t": {t}, "seq": {out.seq}, "heading_deg": {_jnum(out.heading_deg)}, '
-            f'"true_heading_deg": {_jnum(out.true_heading_deg)}, '
-            f'"uncertainty_deg": {_jnum(out.uncertainty_deg)}, "state": "{out.state}", '
-            f'"field": {fld}, "units": {units}, '
-            f'"level_assumed": {"true" if out.level_assumed else "false"}}}'
-        ).encode()
-    except (ValueError, TypeError, IndexError):
+    """The common case of :func:`heading_to_json` through orjson, or None (strict path)."""
+    if not (_fast_common(out) and _finite_or_none(out.heading_deg)
+            and _finite_or_none(out.true_heading_deg) and _finite_or_none(out.uncertainty_deg)
+            and type(out.level_assumed) is bool):
         return None
+    return orjson.dumps({
+        "t": out.t_s, "seq": out.seq, "heading_deg": out.heading_deg,
+        "true_heading_deg": out.true_heading_deg, "uncertainty_deg": out.uncertainty_deg,
+        "state": out.state, "field": out.field, "units": out.units,
+        "level_assumed": out.level_assumed,
+    })
 
 
 def compensated_to_json(out: HeadingOutput) -> bytes:
     """Compensated-field JSON form: ``{"t", "seq", "field": [cx, cy, cz] | null,
     "units", "state"}`` (the field in ``units``, body frame FRD)."""
-    try:
-        common = _fast_common(out)
-    except (ValueError, TypeError, IndexError):
-        common = None
-    if common is not None:
-        t, fld, units = common
-        return (f'{{"t": {t}, "seq": {out.seq}, "field": {fld}, "units": {units}, '
-                f'"state": "{out.state}"}}').encode()
+    if _fast_common(out):
+        return orjson.dumps({"t": out.t_s, "seq": out.seq, "field": out.field,
+                             "units": out.units, "state": out.state})
     ctx = "compensated_to_json"
     _check_type(out, HeadingOutput, ctx)
     return _dumps({
