@@ -38,6 +38,23 @@ class EstimatorConfig:
     #: 1.04 x with). The noise variance is estimated from the fit's own residual
     #: this many times (rounds, each on the corrected fit); 0 disables it.
     noise_bias_rounds: int = 2
+    #: Drift tracking (a temperature-driven offset drift; :mod:`online.drift`).
+    #: At every evaluation under a full-ellipsoid calibration in force, the recent
+    #: samples' magnitude residuals are regressed on the corrected direction: an
+    #: offset shift of the recent data against the calibration in force. A shift
+    #: larger than ``drift_min_offset`` (fraction of F) and ``drift_sigmas``
+    #: standard errors at ``drift_confirmations`` evaluations in a row is drift:
+    #: the fit then forgets with a memory of ``drift_memory_samples`` samples (the
+    #: information so far is rescaled to one memory) until no drift was seen for
+    #: ``drift_quiet_memories`` memories, when the configured forgetting returns.
+    #: drift_memory_samples = 0 disables tracking; it is never used when the
+    #: configured forgetting already remembers less.
+    #: 1000 samples: 20 s at 50 Hz, 100 s at 10 Hz (0.2 F/h at 10 Hz: 0.34 deg).
+    drift_memory_samples: float = 1000.0
+    drift_min_offset: float = 0.001
+    drift_sigmas: float = 6.0
+    drift_confirmations: int = 2
+    drift_quiet_memories: float = 5.0
     #: Evaluate a candidate fit every this many samples while none is in force ...
     evaluate_every: int = 100
     #: Once a calibration is in force, the next evaluation comes when the
@@ -155,7 +172,7 @@ class EstimatorConfig:
         _check(self.prior_memory_fraction >= 0, "prior_memory_fraction", ">= 0", self)
         for name in (
             "evaluate_every", "evaluate_every_accepted", "block_size", "min_samples",
-            "recent_samples", "change_window",
+            "recent_samples", "change_window", "drift_confirmations",
         ):
             v = getattr(self, name)
             _check(isinstance(v, int) and v >= 1, name, "an integer >= 1", self)
@@ -188,6 +205,10 @@ class EstimatorConfig:
         _check(0 <= self.min_uncertainty_improvement < 1, "min_uncertainty_improvement",
                "in [0, 1)", self)
         _check(self.evaluate_growth >= 0, "evaluate_growth", ">= 0", self)
+        _check(self.drift_memory_samples == 0 or self.drift_memory_samples >= 2,
+               "drift_memory_samples", "0 (off) or >= 2", self)
+        for name in ("drift_min_offset", "drift_sigmas", "drift_quiet_memories"):
+            _check(getattr(self, name) >= 0, name, ">= 0", self)
         _check(self.alignment_prior_deg >= 0, "alignment_prior_deg", ">= 0", self)
         _check(
             self.outlier_gate_min <= self.outlier_gate, "outlier_gate_min", "<= outlier_gate", self

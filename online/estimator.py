@@ -43,7 +43,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from . import accel_moments, plane, quadric
+from . import accel_moments, drift, plane, quadric
 from .config import EstimatorConfig
 from .coverage import COARSE_BANDS, COARSE_SECTORS, CoverageMap, cell_index
 from .extraction import calibration_from_ellipsoid, symmetric_sqrt
@@ -213,6 +213,12 @@ class OnlineCalibrator:
         self.n_reseeds = 0
         self._last_decision: Decision | None = None
         self._n_fit_at_fit = 0
+        # drift tracking (online.drift): the memory mode and its counters
+        self.drift_mode = drift.DriftMode.STATIC
+        self.last_drift_shift: drift.OffsetShift | None = None
+        self.n_drift_switches = 0
+        self._drift_hits = 0
+        self._drift_quiet_since = 0
         # state
         self.state = EstimatorState.COLLECTING
         self.reason = Reason.TOO_FEW_SAMPLES
@@ -694,6 +700,10 @@ class OnlineCalibrator:
         if self._gate_ref is not None and self._bad_ema > cfg.change_outlier_fraction:
             self._gate_ref = None  # the cold-start gate disagrees with the data: drop it
             self._bad_ema = 0.0
+        drift_note = self._check_drift()
+        if drift_note:
+            self._next_eval = self.n_arrived + cfg.evaluate_every
+            self._last_decision = None  # the memory changed: fit again now
         if self.calibration is not None and self._last_decision is not None and not force:
             n_eff = self._n_fit if self._lam >= 1.0 else min(self._n_fit, 1.0 / (1.0 - self._lam))
             if self._n_fit - self._n_fit_at_fit < cfg.evaluate_growth * n_eff:
@@ -720,8 +730,70 @@ class OnlineCalibrator:
                 "with a robust fit, outliers are now gated"
             )
         self._apply(decision)
+        if drift_note:
+            self.message = f"{self.message}; {drift_note}"
         self._last_decision = decision
         return decision
+
+    # ------------------------------------------------------------ drift
+    def _drift_memory(self) -> float | None:
+        """The drift-tracking memory (samples), None when tracking does not apply."""
+        m = self.config.drift_memory_samples
+        configured = self.config.forgetting_factor
+        if m <= 0 or (configured < 1.0 and 1.0 / (1.0 - configured) <= m):
+            return None
+        return m
+
+    def _check_drift(self) -> str:
+        """One step of the drift state machine (online.drift); the reason of a switch."""
+        cfg = self.config
+        memory = self._drift_memory()
+        cal = self.calibration
+        if (memory is None or cal is None or not self._gating
+                or cal.model is not FitModel.ELLIPSOID):
+            self._drift_hits = 0
+            return ""
+        self._flush()
+        shift = drift.offset_shift(self._recent_samples(), cal.offset,
+                                   cal.matrix / cal.field_strength)
+        self.last_drift_shift = shift
+        step = drift.next_mode(
+            self.drift_mode, self._drift_hits, self._drift_quiet_since,
+            drift.is_drift(shift, cfg.drift_min_offset, cfg.drift_sigmas), self.n_decided,
+            confirmations=cfg.drift_confirmations,
+            quiet_samples=cfg.drift_quiet_memories * memory, shift=shift,
+        )
+        self._drift_hits, self._drift_quiet_since = step.hits, step.quiet_since
+        if step.mode is not self.drift_mode:
+            self._set_memory(step.mode, memory)
+        return step.reason
+
+    def _set_memory(self, mode: drift.DriftMode, memory: float) -> None:
+        """Switch the forgetting between the configured one and the drift memory."""
+        self._decay_to(self.n_decided)
+        self.n_drift_switches += 1
+        self.drift_mode = mode
+        if mode is drift.DriftMode.TRACKING:
+            # what is known so far counts as one memory: the old offset fades now
+            keep = min(1.0, memory / max(float(self._z[8, 8]), 1.0))
+            self._z *= keep
+            self._moments *= keep
+            self._coverage.decay(keep)
+            self._lam = 1.0 - 1.0 / memory
+            cal = self.calibration
+            if cal is not None and self.config.prior_weight_samples > 0:
+                self._z_prior = self._prior_information(cal.ellipsoid)
+                self._prior_set_at = self.n_decided
+                self._prior_coverage = self.last_coverage
+        else:
+            if self._z_prior is not None:
+                # the prior's accumulated part stays, as constant pseudo-samples
+                self._z = self._z + (1.0 - self._lam ** (self.n_decided - self._prior_set_at)) * (
+                    self._z_prior)
+            self._lam = self.config.forgetting_factor
+            self._z_prior = None if self._lam >= 1.0 else self._prior_information(
+                self.calibration.ellipsoid)
+            self._prior_set_at = self.n_decided
 
     def _covered_cells(self, center: np.ndarray) -> np.ndarray | None:
         """Coarse cells holding data about ``center`` (None when all are covered)."""
@@ -741,6 +813,10 @@ class OnlineCalibrator:
         """
         frac = self._bad_ema
         self.n_changes += 1
+        if self.drift_mode is drift.DriftMode.TRACKING:
+            self.drift_mode = drift.DriftMode.STATIC
+            self._lam = self.config.forgetting_factor
+        self._drift_hits = 0
         self._z = np.zeros_like(self._z)
         self._moments = np.zeros_like(self._moments)
         self._z_prior = None
@@ -1001,7 +1077,7 @@ class OnlineCalibrator:
             if (
                 self._lam < 1.0 and self.config.prior_weight_samples > 0
                 and self.last_coverage >= self.config.min_coverage_ellipsoid
-                and self.last_coverage > self._prior_coverage
+                and self.last_coverage >= self._prior_coverage
             ):
                 # re-anchor the prior only on a calibration the data alone support;
                 # anchoring on fits that lean on the prior would let it random-walk

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -490,3 +491,58 @@ def test_noise_bias_removed_on_a_hemisphere():
         (h_on, off_on), (h_off, off_off) = errs[2], errs[0]
         assert h_on < 0.1 and off_on < 0.002, errs
         assert h_off > 0.25 and off_off > 0.005, errs  # what the correction removes
+
+
+def _drifting_tumble(seed: int, n: int, per_hour: float = 0.2, rate_hz: float = 10.0):
+    """Tumble with a linear offset drift of ``per_hour`` F per hour (random direction)."""
+    rng = np.random.default_rng(seed)
+    dist = sim.Distortion.random(rng, F_UT)
+    rec = sim.tumble(n, rng, distortion=dist, noise_rel=0.005, rate_hz=rate_hz)
+    d = rng.normal(size=3)
+    d *= per_hour * F_UT * dist.raw_scale / 3600.0 / np.linalg.norm(d)
+    return sim.add_offset_drift(rec, d)
+
+
+def _last_heading_error(cal, rec, n_last: int = 300) -> float:
+    return sim.heading_error_deg(cal.offset, cal.matrix, rec.subset(slice(-n_last, None))).rms_deg
+
+
+def test_offset_drift_is_detected_and_tracked():
+    """0.2 F/h for 20 min at 10 Hz: without tracking the fit averages the run and
+    lags by degrees; the drift is detected and the heading follows it."""
+    from online.drift import DriftMode
+
+    rec = _drifting_tumble(5, 12000)
+    est = _run(rec.raw)
+    assert est.drift_mode is DriftMode.TRACKING and est.n_drift_switches == 1
+    assert est.calibration.model is FitModel.ELLIPSOID
+    err = _last_heading_error(est.calibration, rec)
+    assert err < 0.6, err
+    untracked = _run(rec.raw, config=EstimatorConfig(drift_memory_samples=0)).calibration
+    assert _last_heading_error(untracked, rec) > 3 * err  # what tracking is for
+
+
+def test_static_recordings_never_switch_to_drift_tracking():
+    for seed in range(3):
+        rng = np.random.default_rng(40 + seed)
+        rec = sim.tumble(20000, rng, distortion=sim.Distortion.random(rng, F_UT), noise_rel=0.005)
+        est = _run(rec.raw)
+        assert est.n_drift_switches == 0, (seed, est.last_drift_shift)
+
+
+def test_drift_tracking_ends_when_the_drift_stops():
+    from online.drift import DriftMode
+
+    drifting = _drifting_tumble(6, 6000)
+    rng = np.random.default_rng(60)
+    end = drifting.distortion.offset + drifting.offset_drift[-1]
+    still = sim.tumble(10000, rng, distortion=replace(drifting.distortion, offset=end),
+                       noise_rel=0.005, rate_hz=10.0)
+    rec = sim.concat(drifting, still, allow_distortion_change=True)
+    est = OnlineCalibrator(field_strength=F_UT)
+    est.update_many(np.asarray(drifting.raw))
+    assert est.drift_mode is DriftMode.TRACKING
+    est.update_many(np.asarray(still.raw))
+    est.finish()
+    assert est.drift_mode is DriftMode.STATIC and est.n_drift_switches == 2
+    assert _last_heading_error(est.calibration, rec) < 0.2
