@@ -415,6 +415,62 @@ def bench_throughput(tmp: Path, quick: bool, encodings: list[str],
     return out
 
 
+# ------------------------------------------------------------ (b2) sustained rate
+@dataclass
+class SustainedResult:
+    rate_hz: float
+    sent: int
+    send_rate: float
+    received: int
+    lat_ns: np.ndarray
+    counters: dict
+
+
+SUSTAINED_WARM = 2000  # samples sent paced before the measured ones (not measured)
+
+
+def bench_sustained(tmp: Path, quick: bool, encoding: str, port0: int,
+                    rates: list[float]) -> list[SustainedResult]:
+    """One vehicle paced at each rate by the publisher child (not this process, which
+    subscribes to the headings): the rate is sustained when every frame is used and
+    answered (no drop) with the latency staying bounded."""
+    duration = 1.0 if quick else 3.0
+    out = []
+    for k, rate in enumerate(rates):
+        port = port0 + k
+        n = int(rate * duration)
+        spec_file = tmp / f"sustained-{k}.json"
+        result = tmp / f"sustained-{k}.npz"
+        spec_file.write_text(json.dumps({"port": port, "vehicles": 1, "warm": SUSTAINED_WARM,
+                                         "per_vehicle": n, "encoding": encoding,
+                                         "period_s": 1.0 / rate, "out": str(result)}))
+        headings: list[tuple[int, str, bytes]] = []
+        with service_child(tmp, port, "veh-0000", encoding) as svc:
+            with client(port, encoding) as c:
+                subscribe_headings(c.link, headings)
+                proc = subprocess.Popen(
+                    [sys.executable, "-m", "benchmarks.service", "--publisher-child",
+                     str(spec_file)], cwd=REPO_ROOT, env=_env())
+                try:
+                    rc = proc.wait(timeout=60 + 3 * duration)
+                finally:
+                    if proc.poll() is None:
+                        proc.kill()
+                        proc.wait()
+                if rc != 0:
+                    raise RuntimeError(f"sustained-rate publisher child exited {rc}")
+                c.headings = headings
+                wait_quiet(c, SUSTAINED_WARM + n)
+                got = list(headings)
+        data = np.load(result)
+        sent = data["sent"]
+        lat = [t_rx - sent[i - SUSTAINED_WARM] for t_rx, _key, payload in got
+               if 0 <= (i := heading_seq(payload)) - SUSTAINED_WARM < n]
+        out.append(SustainedResult(rate, n, float(data["rate"]), len(lat),
+                                   np.array(lat, dtype=np.int64), svc.final_counters()))
+    return out
+
+
 # ------------------------------------------------------------------ (c) fleet
 @dataclass
 class FleetResult:
@@ -431,17 +487,17 @@ class FleetResult:
 FLEET_WARM = 25  # samples per vehicle while the vehicles join (0.5 s, not measured)
 
 
-def fleet_phase(pubs: list, raw: list[bytes], first: int, count: int
+def fleet_phase(pubs: list, raw: list[bytes], first: int, count: int, period_s: float = 0.02
                 ) -> tuple[np.ndarray, float, float]:
     """Samples first..first+count-1 of K vehicles, frame f (sample first + f // K of
-    vehicle f % K) at f * 20 ms / K: (send times, largest lateness s, frames/s)."""
+    vehicle f % K) at f * period_s / K: (send times, largest lateness s, frames/s)."""
     k = len(pubs)
 
     def send(f: int) -> None:
         pubs[f % k].put(raw[first + f // k])
 
     t0 = time.perf_counter()
-    sent, late = pace(np.arange(count * k) * (0.02 / k), send)
+    sent, late = pace(np.arange(count * k) * (period_s / k), send)
     return sent, late, len(sent) / (time.perf_counter() - t0)
 
 
@@ -449,6 +505,7 @@ def run_publisher(spec_file: str) -> int:
     """The fleet publisher child: K vehicles at 50 Hz; send times saved to spec["out"]."""
     spec = json.loads(Path(spec_file).read_text())
     n_veh, warm, per_vehicle = spec["vehicles"], spec["warm"], spec["per_vehicle"]
+    period = spec.get("period_s", 0.02)  # of each vehicle's samples
     raw, _ = level_payloads(warm + per_vehicle, spec["encoding"])
     enc = wire.encode_payload(MagSample(0.0, 0, (0.0, 0.0, 0.0)), spec["encoding"])[1]
     settings = ZenohSettings(mode="peer", listen=(), connect=(endpoint(spec["port"]),))
@@ -459,9 +516,9 @@ def run_publisher(spec_file: str) -> int:
                 for j in range(n_veh)]
         if not all(p.wait_matching(10.0) for p in pubs):
             return 3
-        sent_warm, _, _ = fleet_phase(pubs, raw, 0, warm)
+        sent_warm, _, _ = fleet_phase(pubs, raw, 0, warm, period)
         time.sleep(1.0)  # the joins' backlog drains
-        sent, late, rate = fleet_phase(pubs, raw, warm, per_vehicle)
+        sent, late, rate = fleet_phase(pubs, raw, warm, per_vehicle, period)
         np.savez(spec["out"], sent_warm=sent_warm, sent=sent, late=np.array(late),
                  rate=np.array(rate))
         time.sleep(0.3)
@@ -522,11 +579,13 @@ def bench_fleet(tmp: Path, quick: bool, encoding: str, port0: int,
 
 # ------------------------------------------------------------------ report
 def report(lat: list[LatencyResult], thr: list[ThroughputResult], fleet: list[FleetResult],
-           fleet_encoding: str) -> None:
+           fleet_encoding: str, sustained: list[SustainedResult] | None = None) -> None:
     if lat:
         report_latency(lat)
     if thr:
         report_throughput(thr)
+    if sustained:
+        report_sustained(sustained, fleet_encoding)
     if fleet:
         report_fleet(fleet, fleet_encoding)
 
@@ -560,6 +619,25 @@ def report_throughput(thr: list[ThroughputResult]) -> None:
     best = max((r.received / r.span_s for r in thr if r.span_s > 0), default=float("nan"))
     print(f"\nTarget >= {TARGET_FPS} frames/s: {'met' if best >= TARGET_FPS else 'NOT met'} "
           f"(best {fmt(best)} headings/s)\n")
+
+
+def report_sustained(res: list[SustainedResult], encoding: str) -> None:
+    print(f"### (b2) sustained rate: one vehicle paced by a publisher process ({encoding})\n")
+    rows, best = [], 0.0
+    for r in res:
+        dropped = r.counters.get("dropped") or {}
+        ok = r.received == r.sent and not dropped
+        if ok:
+            best = max(best, r.rate_hz)
+        rows.append([fmt(r.rate_hz), r.sent, fmt(r.send_rate), r.received,
+                     fmt(ms(r.lat_ns, 50)), fmt(ms(r.lat_ns, 99)),
+                     fmt(r.counters.get("service_p99_ms", float("nan"))),
+                     dropped or "none", "yes" if ok else "no"])
+    print(table(["target rate /s", "frames", "sent/s", "headings received", "p50 ms", "p99 ms",
+                 "in-service p99 ms", "service dropped", "sustained"], rows))
+    print(f"\nTarget >= {TARGET_FPS} frames/s sustained (all used and answered, nothing "
+          f"dropped): {'met' if best >= TARGET_FPS else 'NOT met'} (highest rate sustained: "
+          f"{fmt(best) if best else 'none'} /s)\n")
 
 
 def report_fleet(fleet: list[FleetResult], fleet_encoding: str) -> None:
@@ -599,7 +677,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--fleet-encoding", choices=("json", "binary"), default="json")
     parser.add_argument("--vehicles", type=int, nargs="*", default=None,
                         help="fleet sizes for (c) (default 50 100 200 300; --quick 50 200)")
-    parser.add_argument("--only", choices=("latency", "throughput", "fleet"), nargs="*",
+    parser.add_argument("--rates", type=float, nargs="*", default=None,
+                        help="paced rates for (b2) (default 10000 20000 25000 30000; "
+                             "--quick 10000 20000)")
+    parser.add_argument("--only", choices=("latency", "throughput", "sustained", "fleet"),
+                        nargs="*",
                         default=None, help="run only these parts (default: all three)")
     parser.add_argument("--echo-child", type=int, default=None, help=argparse.SUPPRESS)
     parser.add_argument("--publisher-child", default=None, help=argparse.SUPPRESS)
@@ -626,13 +708,17 @@ def main(argv: list[str] | None = None) -> int:
         state.mkdir()
         for v in ["bench"] + [f"veh-{j:04d}" for j in range(max(counts))]:
             save_calibration(str(state / f"{v}.calibration.json"), cal)
-        parts = set(args.only or ("latency", "throughput", "fleet"))
+        parts = set(args.only or ("latency", "throughput", "sustained", "fleet"))
         lat = bench_latency(tmp, args.quick, encodings) if "latency" in parts else []
         thr = (bench_throughput(tmp, args.quick, encodings, PORT_BASE + 10)
                if "throughput" in parts else [])
+        rates = args.rates or ([10_000, 20_000] if args.quick
+                               else [10_000, 20_000, 25_000, 30_000])
+        sustained = (bench_sustained(tmp, args.quick, args.fleet_encoding, PORT_BASE + 30,
+                                     rates) if "sustained" in parts else [])
         fleet = (bench_fleet(tmp, args.quick, args.fleet_encoding, PORT_BASE + 20, counts)
                  if "fleet" in parts else [])
-    report(lat, thr, fleet, args.fleet_encoding)
+    report(lat, thr, fleet, args.fleet_encoding, sustained)
     return 0
 
 
