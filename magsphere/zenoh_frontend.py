@@ -153,6 +153,7 @@ class ZenohFrontend:
         self._pub(vehicle, "calibration", self.keys.calibration, wire.ENCODING_JSON).put(payload)
 
     def status(self, vehicle: str, status: dict) -> None:
+        status.setdefault("zenoh", self.link.connections())  # sessions gone and back
         self._pub(vehicle, "status", self.keys.status, wire.ENCODING_JSON).put(
             wire.status_to_json(status))
 

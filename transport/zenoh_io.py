@@ -15,6 +15,9 @@ What it adds on top of ``zenoh`` itself:
   it never escapes into Zenoh and later samples keep arriving.
 * ``key_for`` / ``vehicle_from_key`` build and parse the per-vehicle keys of
   the service contract (``vehicle/{vehicle}/mag/raw`` and friends).
+* ``ZenohLink.connections()`` counts the sessions that connect to and leave
+  this one (Zenoh's transport events), and the outages: stretches with no other
+  session connected after one had been (a sensor peer gone and back).
 
 Encodings are plain strings such as ``"application/json"`` or
 ``"zenoh/bytes;magsphere.raw/1"``. A received sample whose encoding is Zenoh's
@@ -485,6 +488,12 @@ class ZenohLink:
         }
         self._entities: list[Any] = []
         self.open_seconds: float | None = None
+        # transport events (sessions of other peers/routers/clients to this one)
+        self._remotes: set[str] = set()
+        self._conn: dict[str, Any] = {"connected": 0, "disconnected": 0, "outages": 0,
+                                      "outage_s": 0.0}
+        self._outage_since: float | None = None
+        self._transport_listener: Any = None
 
     # -- lifecycle ---------------------------------------------------------
     def open(self) -> ZenohLink:
@@ -506,6 +515,12 @@ class ZenohLink:
                 f"connect={list(s.connect)}): {exc}; {hint}"
             ) from exc
         self.open_seconds = time.perf_counter() - t0
+        try:
+            self._transport_listener = self._session.info.declare_transport_events_listener(
+                self._on_transport, history=True)
+        except Exception:  # an older zenoh: no connection counts, nothing else changes
+            log.warning("zenoh transport events unavailable: no connection counters",
+                        exc_info=True)
         log.info(
             "zenoh %s session %s open in %.1f ms (listen=%s connect=%s)",
             self.settings.mode,
@@ -521,6 +536,12 @@ class ZenohLink:
         self._entities.clear()
         if session is None:
             return
+        listener, self._transport_listener = self._transport_listener, None
+        if listener is not None:
+            try:
+                listener.undeclare()
+            except Exception:  # closing anyway
+                pass
         try:
             session.close()
         except Exception:  # closing twice or during teardown
@@ -554,6 +575,49 @@ class ZenohLink:
             return v
 
     # -- info --------------------------------------------------------------
+    def _on_transport(self, event: Any) -> None:
+        """Zenoh transport event: another session connected (PUT) or left (DELETE)."""
+        try:
+            zid = str(event.transport.zid)
+            put = event.kind == zenoh.SampleKind.PUT
+        except Exception:  # nothing may escape into zenoh's thread
+            log.debug("unreadable transport event", exc_info=True)
+            return
+        now = time.monotonic()
+        with self._lock:
+            c = self._conn
+            if put:
+                if zid in self._remotes:
+                    return
+                self._remotes.add(zid)
+                c["connected"] += 1
+                if self._outage_since is not None:
+                    c["outage_s"] += now - self._outage_since
+                    self._outage_since = None
+            else:
+                if zid not in self._remotes:
+                    return
+                self._remotes.discard(zid)
+                c["disconnected"] += 1
+                if not self._remotes:
+                    c["outages"] += 1
+                    self._outage_since = now
+            n = len(self._remotes)
+        log.info("zenoh: %s %s %s (%d connected)", str(getattr(event.transport, "whatami", "")),
+                 zid, "connected" if put else "left", n)
+
+    def connections(self) -> dict[str, Any]:
+        """Sessions connected now (``peers``), connections and disconnections since
+        open, ``outages`` (times the last connected session left) and ``outage_s``
+        (seconds with none connected after the first one, a running outage included)."""
+        with self._lock:
+            d = dict(self._conn)
+            d["peers"] = len(self._remotes)
+            if self._outage_since is not None:
+                d["outage_s"] += time.monotonic() - self._outage_since
+            d["in_outage"] = self._outage_since is not None
+        return d
+
     def peers(self) -> list[str]:
         """Zenoh ids of the peers and routers this session is connected to."""
         info = self.session.info
