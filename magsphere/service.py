@@ -26,6 +26,7 @@ from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 
+from magsphere.estimator_thread import EstimatorThread
 from magsphere.service_config import ServiceConfig
 from magsphere.vehicle import VehiclePipeline, VehicleSettings
 from online.types import (
@@ -151,6 +152,7 @@ class Service:
         self._expect_accel = cfg.zenoh.accel if cfg.service.transport == "zenoh" else True
         self._t_start = time.monotonic()
         self.stop_event = threading.Event()
+        self.estimator_thread: EstimatorThread | None = None  # see start_estimator_thread
         # in-service latency (ns) of the last LATENCY_WINDOW headings, a ring
         self._latency_ns = np.zeros(LATENCY_WINDOW, dtype=np.int64)
         self._latency_n = 0
@@ -199,6 +201,8 @@ class Service:
             declination_deg=self.declination_deg, pair_max_gap_s=svc.pair_max_gap_s,
         )
         p = VehiclePipeline(settings)
+        if self.estimator_thread is not None:
+            p.estimator = self.estimator_thread.wrap(p.estimator)
         self.vehicles[vehicle_id] = p
         log.info("vehicle %s: pipeline created (%s)", vehicle_id,
                  "warm start" if p.estimator.calibration is not None else "cold start")
@@ -428,6 +432,10 @@ class Service:
             "mag_hold_timeouts": self.counters["mag_hold_timeouts"],
             "mag_waiting": sum(len(h) for h in list(self._held.values())),
             "rate_hz": received / up if up > 0 else 0.0,
+            # raw samples answered but not used for estimation (the estimator thread's
+            # backlog was full), and those waiting for it now
+            "estimator_behind": self.estimator_thread.behind if self.estimator_thread else 0,
+            "estimator_pending": self.estimator_thread.pending if self.estimator_thread else 0,
             **self.latency_ms(),
         }
         if vehicle is not None and vehicle in self.vehicles:
@@ -477,8 +485,25 @@ class Service:
             if time.perf_counter() >= deadline:
                 break
 
+    def start_estimator_thread(self) -> EstimatorThread:
+        """Run the estimators' updates on their own thread from now on (see
+        magsphere/estimator_thread.py); the headings no longer wait for a fit."""
+        if self.estimator_thread is None:
+            t = EstimatorThread(self.cfg.service.estimator_backlog)
+            t.start()
+            for p in self.vehicles.values():
+                p.estimator = t.wrap(p.estimator)
+            self.estimator_thread = t
+        return self.estimator_thread
+
     def run(self, duration_s: float | None = None) -> None:
-        """Process frames until stop_event is set (or duration_s passed)."""
+        """Process frames until stop_event is set (or duration_s passed).
+
+        Starts the estimator thread when ``service.estimator_thread`` is on and no
+        Rerun view reads the estimators (``[viz]``: they then run inline).
+        """
+        if self.cfg.service.estimator_thread and not self.cfg.viz.enabled:
+            self.start_estimator_thread()
         deadline = None if duration_s is None else time.monotonic() + duration_s
         while not self.stop_event.is_set():
             if deadline is not None and time.monotonic() >= deadline:
@@ -507,6 +532,8 @@ class Service:
     def shutdown(self) -> None:
         """Use the raw samples still held, then persist every vehicle's calibration."""
         self.release_due(math.inf)
+        if self.estimator_thread is not None:
+            self.estimator_thread.stop()  # the samples it still holds are estimated first
         for (vehicle, kind), buf in self._ahead.items():
             p = self.vehicles.get(vehicle)
             while buf and p is not None:

@@ -73,6 +73,14 @@ class ServiceSection:
     #: Python's 5 ms default a frame can wait up to 5 ms for a busy thread to let go,
     #: which alone breaks a 2 ms latency budget under load. In [1e-5, 0.1].
     gil_switch_interval_s: float = 0.0005
+    #: Run the estimators' updates (block folds 0.1-0.5 ms, candidate fits 1-3 ms) on
+    #: their own thread, so a fit never delays a heading; each raw sample is answered
+    #: with the calibration in force when it arrives. Off: inline (replay-exact).
+    #: Always inline while a Rerun view ([viz]) reads the estimators.
+    estimator_thread: bool = True
+    #: Most raw samples waiting for the estimator thread; beyond it a sample is still
+    #: answered but not used for estimation (counted: ``estimator_behind``). >= 1.
+    estimator_backlog: int = 50_000
 
     def __post_init__(self) -> None:
         bad = any(c in self.vehicle for c in "/?#$ ") or (
@@ -94,7 +102,7 @@ class ServiceSection:
                 and 1e-5 <= self.gil_switch_interval_s <= 0.1):
             raise ConfigError(f"service.gil_switch_interval_s: must be in [1e-05, 0.1] s, got "
                               f"{self.gil_switch_interval_s!r}")
-        for name in ("queue_size", "max_vehicles"):
+        for name in ("queue_size", "max_vehicles", "estimator_backlog"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"service.{name}: must be >= 1, got {getattr(self, name)!r}")
         for name in ("mount", "imu_mount"):
