@@ -540,6 +540,10 @@ def open_bus(settings: CanSettings) -> can.BusABC:
         ) from exc
 
 
+#: Error class bit of a SocketCAN error frame's id: the controller went bus-off
+#: (linux/can/error.h CAN_ERR_BUSOFF).
+CAN_ERR_BUSOFF = 0x40
+
 SampleCallback = Callable[[Sample], None]
 BadFrameCallback = Callable[[str, "can.Message | None"], None]
 
@@ -553,7 +557,9 @@ class CanLink:
     Frames of DBC messages that are not inputs are counted as ``frames_ignored``.
     Callback exceptions are logged and counted (``callback_errors``).
 
-    A ``can.CanError`` or ``OSError`` from recv or send counts ``bus_errors``;
+    An error frame reporting bus-off (SocketCAN's CAN_ERR_BUSOFF) counts
+    ``bus_off_frames`` (and is a bad frame, reason "error frame", as every error
+    frame). A ``can.CanError`` or ``OSError`` from recv or send counts ``bus_errors``;
     the bus is shut down and reopened by the receive thread (or by ``send`` when
     no thread runs) after the backoff delay. ``reconnects`` counts successful
     reopenings, ``reconnect_failures`` failed ones, ``outage_s`` the total time
@@ -595,6 +601,7 @@ class CanLink:
             "reconnect_failures": 0,
             "outage_s": 0.0,
             "callback_errors": 0,
+            "bus_off_frames": 0,
         }
 
     # ----------------------------------------------------------------- lifecycle
@@ -744,6 +751,8 @@ class CanLink:
     ) -> None:
         with self._lock:
             self._counters["frames_in"] += 1
+            if msg.is_error_frame and msg.arbitration_id & CAN_ERR_BUSOFF:
+                self._counters["bus_off_frames"] += 1  # the controller went bus-off
         try:
             sample = self.codec.decode(msg)
         except FrameError as exc:
