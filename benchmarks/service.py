@@ -448,17 +448,7 @@ def bench_sustained(tmp: Path, quick: bool, encoding: str, port0: int,
         with service_child(tmp, port, "veh-0000", encoding) as svc:
             with client(port, encoding) as c:
                 subscribe_headings(c.link, headings)
-                proc = subprocess.Popen(
-                    [sys.executable, "-m", "benchmarks.service", "--publisher-child",
-                     str(spec_file)], cwd=REPO_ROOT, env=_env())
-                try:
-                    rc = proc.wait(timeout=60 + 3 * duration)
-                finally:
-                    if proc.poll() is None:
-                        proc.kill()
-                        proc.wait()
-                if rc != 0:
-                    raise RuntimeError(f"sustained-rate publisher child exited {rc}")
+                run_publisher_child(spec_file, 60 + 3 * duration, "sustained-rate")
                 c.headings = headings
                 wait_quiet(c, SUSTAINED_WARM + n)
                 got = list(headings)
@@ -499,6 +489,20 @@ def fleet_phase(pubs: list, raw: list[bytes], first: int, count: int, period_s: 
     t0 = time.perf_counter()
     sent, late = pace(np.arange(count * k) * (period_s / k), send)
     return sent, late, len(sent) / (time.perf_counter() - t0)
+
+
+def run_publisher_child(spec_file: Path, timeout_s: float, what: str) -> None:
+    """Run the publisher child (``--publisher-child SPEC``) to its end."""
+    proc = subprocess.Popen([sys.executable, "-m", "benchmarks.service", "--publisher-child",
+                             str(spec_file)], cwd=REPO_ROOT, env=_env())
+    try:
+        rc = proc.wait(timeout=timeout_s)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    if rc != 0:
+        raise RuntimeError(f"{what} publisher child exited {rc}")
 
 
 def run_publisher(spec_file: str) -> int:
@@ -547,17 +551,7 @@ def bench_fleet(tmp: Path, quick: bool, encoding: str, port0: int,
             with client(port, encoding) as c:
                 subscribe_headings(c.link, headings)
                 c.link.get_replies("vehicle/veh-0000/mag/calibration", 2.0)  # round trip
-                proc = subprocess.Popen(
-                    [sys.executable, "-m", "benchmarks.service", "--publisher-child",
-                     str(spec_file)], cwd=REPO_ROOT, env=_env())
-                try:
-                    rc = proc.wait(timeout=60 + 3 * duration)
-                finally:
-                    if proc.poll() is None:
-                        proc.kill()
-                        proc.wait()
-                if rc != 0:
-                    raise RuntimeError(f"fleet publisher child exited {rc}")
+                run_publisher_child(spec_file, 60 + 3 * duration, "fleet")
                 c.headings = headings
                 wait_quiet(c, (warm + per_vehicle) * n_veh)
                 got = list(headings)
