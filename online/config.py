@@ -40,20 +40,30 @@ class EstimatorConfig:
     noise_bias_rounds: int = 2
     #: Drift tracking (a temperature-driven offset drift; :mod:`online.drift`).
     #: At every evaluation under a full-ellipsoid calibration in force, the recent
-    #: samples' magnitude residuals are regressed on the corrected direction: an
-    #: offset shift of the recent data against the calibration in force. A shift
-    #: larger than ``drift_min_offset`` (fraction of F) and ``drift_sigmas``
-    #: standard errors at ``drift_confirmations`` evaluations in a row is drift:
-    #: the fit then forgets with a memory of ``drift_memory_samples`` samples (the
-    #: information so far is rescaled to one memory) until no drift was seen for
-    #: ``drift_quiet_memories`` memories, when the configured forgetting returns.
-    #: drift_memory_samples = 0 disables tracking; it is never used when the
-    #: configured forgetting already remembers less.
-    #: 1000 samples: 20 s at 50 Hz, 100 s at 10 Hz (0.2 F/h at 10 Hz: 0.34 deg).
+    #: samples (those in directions the calibration was fitted on) have their
+    #: magnitude residuals regressed on the corrected direction: an offset shift
+    #: of the recent data against the calibration in force. It is drift when the
+    #: shift is larger than ``drift_min_offset`` (fraction of F) and
+    #: ``drift_misfit_factor`` times the model misfit, beyond ``drift_sigmas``
+    #: standard errors, on samples covering at least ``drift_min_coverage`` of the
+    #: 80 coarse direction cells, at ``drift_confirmations`` checks at least
+    #: ``recent_samples`` apart pointing the same way (cosine >=
+    #: ``drift_min_agreement``) with none in between seeing no drift. The fit then
+    #: forgets with a memory of ``drift_memory_samples`` samples (what is known so
+    #: far is rescaled to one memory, the prior re-anchored at each acceptance)
+    #: until no drift was seen for ``drift_quiet_memories`` memories, when the
+    #: configured forgetting returns. drift_memory_samples = 0 disables tracking;
+    #: it is not used when the configured forgetting already remembers less.
+    #: 1000 samples: 20 s at 50 Hz, 100 s at 10 Hz (0.2 F/h at 10 Hz: 0.33 deg).
     drift_memory_samples: float = 1000.0
     drift_min_offset: float = 0.001
     drift_sigmas: float = 6.0
-    drift_confirmations: int = 2
+    drift_min_coverage: float = 0.3
+    #: Model misfit: the regression's residual beyond the sample-to-sample noise;
+    #: a real sensor's misfit poses as an offset shift on any subset of attitudes.
+    drift_misfit_factor: float = 3.0
+    drift_min_agreement: float = 0.8
+    drift_confirmations: int = 3
     drift_quiet_memories: float = 5.0
     #: Evaluate a candidate fit every this many samples while none is in force ...
     evaluate_every: int = 100
@@ -181,7 +191,7 @@ class EstimatorConfig:
             _check(isinstance(v, int) and v >= 0, name, "an integer >= 0", self)
         for name in (
             "min_coverage_ellipsoid", "min_coverage_sphere", "min_azimuth_coverage",
-            "disturbance_outlier_fraction", "change_outlier_fraction",
+            "disturbance_outlier_fraction", "change_outlier_fraction", "drift_min_coverage",
         ):
             _check(0.0 <= getattr(self, name) <= 1.0, name, "in [0, 1]", self)
         _check(
@@ -207,8 +217,10 @@ class EstimatorConfig:
         _check(self.evaluate_growth >= 0, "evaluate_growth", ">= 0", self)
         _check(self.drift_memory_samples == 0 or self.drift_memory_samples >= 2,
                "drift_memory_samples", "0 (off) or >= 2", self)
-        for name in ("drift_min_offset", "drift_sigmas", "drift_quiet_memories"):
+        for name in ("drift_min_offset", "drift_sigmas", "drift_quiet_memories",
+                     "drift_misfit_factor"):
             _check(getattr(self, name) >= 0, name, ">= 0", self)
+        _check(-1.0 <= self.drift_min_agreement <= 1.0, "drift_min_agreement", "in [-1, 1]", self)
         _check(self.alignment_prior_deg >= 0, "alignment_prior_deg", ">= 0", self)
         _check(
             self.outlier_gate_min <= self.outlier_gate, "outlier_gate_min", "<= outlier_gate", self

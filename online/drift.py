@@ -26,8 +26,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .coverage import COARSE_BANDS, COARSE_SECTORS, N_COARSE, cell_index
+
 #: Fewest recent samples for the regression (4 coefficients).
 MIN_SAMPLES = 50
+#: Median of |x| for x ~ N(0, sigma^2) is 0.6745 sigma.
+_MEDIAN_ABS_TO_SIGMA = 1.4826
 
 
 class DriftMode(enum.StrEnum):
@@ -44,6 +48,8 @@ class OffsetShift:
     shift: np.ndarray  # (3,)
     sigmas: float  # Mahalanobis length of ``shift`` (standard errors)
     samples: int
+    coverage: float  # fraction of the 80 coarse cells the samples' directions fall in
+    misfit: float  # RMS of what the regression leaves beyond the sample noise (F = 1)
 
     @property
     def magnitude(self) -> float:
@@ -70,17 +76,38 @@ def offset_shift(raw: np.ndarray, offset: np.ndarray, w_unit: np.ndarray) -> Off
         return None
     res = r - x @ beta
     s2 = float(res @ res) / max(raw.shape[0] - 4, 1)
+    # sample noise from successive samples (a smooth misfit hardly changes between
+    # them); what the regression leaves beyond it is model misfit
+    noise = _MEDIAN_ABS_TO_SIGMA * float(np.median(np.abs(np.diff(res)))) / math.sqrt(2.0)
+    misfit = math.sqrt(max(s2 - noise * noise, 0.0))
     shift = beta[:3]
     try:
         chi2 = float(shift @ np.linalg.solve(s2 * cov_unit, shift)) if s2 > 0 else math.inf
     except np.linalg.LinAlgError:
         return None
-    return OffsetShift(shift, math.sqrt(max(chi2, 0.0)), int(raw.shape[0]))
+    cells = np.unique(cell_index(c, COARSE_BANDS, COARSE_SECTORS)).size
+    return OffsetShift(shift, math.sqrt(max(chi2, 0.0)), int(raw.shape[0]), cells / N_COARSE,
+                       misfit)
 
 
-def is_drift(shift: OffsetShift | None, min_offset: float, min_sigmas: float) -> bool:
-    """A shift both physically relevant (> min_offset of F) and significant."""
-    return shift is not None and shift.magnitude > min_offset and shift.sigmas > min_sigmas
+def is_drift(shift: OffsetShift | None, min_offset: float, min_sigmas: float,
+             min_coverage: float, misfit_factor: float) -> bool:
+    """A shift physically relevant (> min_offset of F), significant (> min_sigmas),
+    larger than ``misfit_factor`` times the model misfit, and seen on samples
+    spread over at least ``min_coverage`` of the directions. A real sensor's model
+    misfit (about 1 % residual on the hand-rotated recordings of ../shared/data)
+    poses as an offset shift of 1-3 % on any subset of attitudes, which the noise
+    level alone (the sigma test) does not see."""
+    return (shift is not None and shift.magnitude > max(min_offset, misfit_factor * shift.misfit)
+            and shift.sigmas > min_sigmas and shift.coverage >= min_coverage)
+
+
+def agrees(shift: OffsetShift | None, previous: np.ndarray | None, min_cosine: float) -> bool:
+    """The shift points the way of the previous drift seen (a drift keeps its way)."""
+    if shift is None or previous is None:
+        return True
+    den = shift.magnitude * float(np.linalg.norm(previous))
+    return den > 0 and float(shift.shift @ previous) / den >= min_cosine
 
 
 @dataclass(frozen=True, slots=True)
@@ -88,34 +115,45 @@ class DriftStep:
     """Outcome of one drift check: the mode, the counters, and why (empty: no switch)."""
 
     mode: DriftMode
-    hits: int  # consecutive checks that saw drift (static mode)
+    hits: int  # consecutive checks that saw drift the same way (static mode)
     quiet_since: int  # sample position since which no drift was seen (tracking mode)
+    last_hit: np.ndarray | None = None  # shift of the latest check counted as a hit
+    last_hit_pos: int = -1  # its sample position
     reason: str = ""
 
 
-def next_mode(mode: DriftMode, hits: int, quiet_since: int, drift: bool, pos: int, *,
-              confirmations: int, quiet_samples: float, shift: OffsetShift | None) -> DriftStep:
-    """The drift state machine.
+def next_mode(prev: DriftStep, drift: bool, pos: int, *, confirmations: int, spacing: int,
+              min_cosine: float, quiet_samples: float, shift: OffsetShift | None) -> DriftStep:
+    """The drift state machine (``drift``: this check saw drift, :func:`is_drift`).
 
-    static -> tracking after ``confirmations`` checks in a row that saw drift;
-    tracking -> static when no check saw drift for ``quiet_samples`` samples.
+    static -> tracking after ``confirmations`` hits: checks at least ``spacing``
+    samples apart (disjoint sets of recent samples) that saw drift the same way
+    (:func:`agrees`, cosine >= ``min_cosine``), with no check in between that saw
+    none; tracking -> static when no check saw drift for ``quiet_samples`` samples.
     """
     size = "-" if shift is None else f"{100 * shift.magnitude:.2f} % of F"
     sig = "-" if shift is None else f"{shift.sigmas:.1f}"
-    if mode is DriftMode.STATIC:
-        hits = hits + 1 if drift else 0
+    hit = None if shift is None or not drift else shift.shift
+    if prev.mode is DriftMode.STATIC:
+        if not drift:
+            return DriftStep(prev.mode, 0, pos)
+        if prev.hits and pos - prev.last_hit_pos < spacing:
+            return prev  # not yet independent of the latest hit
+        hits = prev.hits + 1 if agrees(shift, prev.last_hit, min_cosine) else 1
         if hits >= confirmations:
-            return DriftStep(DriftMode.TRACKING, 0, pos,
+            return DriftStep(DriftMode.TRACKING, 0, pos, None, -1,
                              f"offset drift: recent samples moved {size} ({sig} sigma) from the "
-                             f"calibration in force at {hits} checks in a row; tracking it")
-        return DriftStep(mode, hits, pos)
+                             f"calibration in force, the same way at {hits} checks in a row; "
+                             "tracking it")
+        return DriftStep(prev.mode, hits, pos, hit, pos)
     if drift:
-        return DriftStep(mode, 0, pos)
-    if pos - quiet_since >= quiet_samples:
-        return DriftStep(DriftMode.STATIC, 0, pos,
-                         f"offset drift stopped: none seen for {pos - quiet_since} samples; "
+        return DriftStep(prev.mode, 0, pos, hit)
+    if pos - prev.quiet_since >= quiet_samples:
+        return DriftStep(DriftMode.STATIC, 0, pos, None, -1,
+                         f"offset drift stopped: none seen for {pos - prev.quiet_since} samples; "
                          "back to the configured memory")
-    return DriftStep(mode, 0, quiet_since)
+    return DriftStep(prev.mode, 0, prev.quiet_since, prev.last_hit)
 
 
-__all__ = ["DriftMode", "DriftStep", "OffsetShift", "is_drift", "next_mode", "offset_shift"]
+__all__ = ["DriftMode", "DriftStep", "OffsetShift", "agrees", "is_drift", "next_mode",
+           "offset_shift"]

@@ -62,6 +62,8 @@ _CHUNK = 1 << 16  # vectorised path: samples per block (stays in cache)
 #: Accelerometer samples outside this range of |f| (m/s^2) carry no usable tilt.
 _MIN_ACCEL, _MAX_ACCEL = 1e-3, 1e3
 STANDARD_GRAVITY = 9.80665  # m/s^2
+#: Median of |x| for x ~ N(0, sigma^2) is 0.6745 sigma: sigma = 1.4826 median|x|.
+_MEDIAN_ABS_TO_SIGMA = 1.4826
 
 
 def _quasi_static(acc: np.ndarray, tolerance: float) -> np.ndarray:
@@ -214,11 +216,9 @@ class OnlineCalibrator:
         self._last_decision: Decision | None = None
         self._n_fit_at_fit = 0
         # drift tracking (online.drift): the memory mode and its counters
-        self.drift_mode = drift.DriftMode.STATIC
+        self._drift = drift.DriftStep(drift.DriftMode.STATIC, 0, 0)
         self.last_drift_shift: drift.OffsetShift | None = None
         self.n_drift_switches = 0
-        self._drift_hits = 0
-        self._drift_quiet_since = 0
         # state
         self.state = EstimatorState.COLLECTING
         self.reason = Reason.TOO_FEW_SAMPLES
@@ -646,12 +646,20 @@ class OnlineCalibrator:
     def _purge_recent_outliers(self) -> int:
         """At the first acceptance, take the recent samples the new calibration gates
         out (spikes that came before anything could be gated) back out of the
-        information: exact in information form. Returns how many were removed."""
+        information: exact in information form. Returns how many were removed.
+
+        These samples were part of the fit, so the calibration is no extrapolation
+        for them and the fit error is inflated by the spikes themselves: the gate
+        is ``outlier_sigmas`` times a robust residual scale (median absolute
+        residual), without the looser gate of uncovered cells. After a purge the
+        next evaluation comes early, so a fit without the spikes can replace the
+        one that had them."""
         n = self._recent_n
         pos = self._recent_pos[:n]
-        flags = self._magnitude_flags(self._recent[:n]) & (pos >= 0)
+        flags = self._purge_flags(self._recent[:n]) & (pos >= 0)
         if not np.any(flags):
             return 0
+        self._next_eval = min(self._next_eval, self.n_arrived + self.config.evaluate_every)
         raw, acc, p = self._recent[:n][flags], self._recent_acc[:n][flags], pos[flags]
         u = (raw - self._x0) / self._scale
         w = self._lam ** (self._ref_pos - p).astype(float)
@@ -673,6 +681,20 @@ class OnlineCalibrator:
         self.n_outliers += k
         self.n_purged += k
         return k
+
+    def _purge_flags(self, raw: np.ndarray) -> np.ndarray:
+        """Outliers among samples the calibration in force was fitted on (see the purge)."""
+        cfg = self.config
+        cal = self.calibration
+        if cal is None or raw.shape[0] == 0:
+            return np.zeros(raw.shape[0], dtype=bool)
+        c = (raw - cal.offset) @ (cal.matrix / cal.field_strength).T
+        res = np.abs(np.linalg.norm(c, axis=1) - 1.0)
+        gate = cfg.outlier_gate
+        if cal.model is FitModel.ELLIPSOID:
+            scale = _MEDIAN_ABS_TO_SIGMA * float(np.median(res))
+            gate = min(max(cfg.outlier_sigmas * scale, cfg.outlier_gate_min), cfg.outlier_gate)
+        return res > gate
 
     def _recent_samples(self) -> np.ndarray:
         return self._recent[: self._recent_n]
@@ -751,28 +773,40 @@ class OnlineCalibrator:
         cal = self.calibration
         if (memory is None or cal is None or not self._gating
                 or cal.model is not FitModel.ELLIPSOID):
-            self._drift_hits = 0
+            self._drift = replace(self._drift, hits=0, last_hit=None)
             return ""
         self._flush()
-        shift = drift.offset_shift(self._recent_samples(), cal.offset,
-                                   cal.matrix / cal.field_strength)
+        recent = self._recent_samples()
+        if self._gate_cells is not None:
+            # only where the calibration was fitted: elsewhere it is an extrapolation
+            # and the recent samples disagree with it without any drift
+            recent = recent[self._gate_cells[cell_index(recent - cal.offset, COARSE_BANDS,
+                                                        COARSE_SECTORS)]]
+        shift = drift.offset_shift(recent, cal.offset, cal.matrix / cal.field_strength)
         self.last_drift_shift = shift
+        seen = drift.is_drift(shift, cfg.drift_min_offset, cfg.drift_sigmas,
+                              cfg.drift_min_coverage, cfg.drift_misfit_factor)
         step = drift.next_mode(
-            self.drift_mode, self._drift_hits, self._drift_quiet_since,
-            drift.is_drift(shift, cfg.drift_min_offset, cfg.drift_sigmas), self.n_decided,
-            confirmations=cfg.drift_confirmations,
+            self._drift, seen, self.n_decided, confirmations=cfg.drift_confirmations,
+            spacing=cfg.recent_samples,
+            min_cosine=cfg.drift_min_agreement,
             quiet_samples=cfg.drift_quiet_memories * memory, shift=shift,
         )
-        self._drift_hits, self._drift_quiet_since = step.hits, step.quiet_since
-        if step.mode is not self.drift_mode:
+        switch = step.mode is not self._drift.mode
+        self._drift = step
+        if switch:
             self._set_memory(step.mode, memory)
         return step.reason
+
+    @property
+    def drift_mode(self) -> drift.DriftMode:
+        """The memory mode: the configured one (static) or drift tracking."""
+        return self._drift.mode
 
     def _set_memory(self, mode: drift.DriftMode, memory: float) -> None:
         """Switch the forgetting between the configured one and the drift memory."""
         self._decay_to(self.n_decided)
         self.n_drift_switches += 1
-        self.drift_mode = mode
         if mode is drift.DriftMode.TRACKING:
             # what is known so far counts as one memory: the old offset fades now
             keep = min(1.0, memory / max(float(self._z[8, 8]), 1.0))
@@ -814,9 +848,8 @@ class OnlineCalibrator:
         frac = self._bad_ema
         self.n_changes += 1
         if self.drift_mode is drift.DriftMode.TRACKING:
-            self.drift_mode = drift.DriftMode.STATIC
             self._lam = self.config.forgetting_factor
-        self._drift_hits = 0
+        self._drift = drift.DriftStep(drift.DriftMode.STATIC, 0, self.n_decided)
         self._z = np.zeros_like(self._z)
         self._moments = np.zeros_like(self._moments)
         self._z_prior = None

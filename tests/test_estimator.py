@@ -546,3 +546,21 @@ def test_drift_tracking_ends_when_the_drift_stops():
     est.finish()
     assert est.drift_mode is DriftMode.STATIC and est.n_drift_switches == 2
     assert _last_heading_error(est.calibration, rec) < 0.2
+
+
+@pytest.mark.parametrize("seed", [4, 7])
+def test_cold_start_spike_in_an_empty_direction_is_purged(seed):
+    """A 1.3 F spike before the first acceptance, in a direction no sample covers
+    yet: the purge at the first acceptance takes it back out (its gate there used
+    to be the loose one of uncovered cells, and the error grew 1.6-1.9x)."""
+    rng = np.random.default_rng(300 + seed)
+    clean = sim.tumble(3000, rng, distortion=sim.Distortion.random(rng, F_UT), noise_rel=0.005)
+    raw = np.array(clean.raw)
+    d = clean.distortion
+    far = -(raw[:300] - d.offset).mean(axis=0)
+    raw[60] = d.offset + 1.3 * F_UT * d.raw_scale * far / np.linalg.norm(far)
+    errs = []
+    for r in (clean.raw, raw):
+        cal = _run(r).calibration
+        errs.append(sim.heading_error_deg(cal.offset, cal.matrix, clean).rms_deg)
+    assert errs[1] < 1.1 * errs[0], errs
