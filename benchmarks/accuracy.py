@@ -64,7 +64,6 @@ from benchmarks.peers import (  # noqa: E402
     CalibrationFailed,
     Method,
     available_methods,
-    magsphere_online,
 )
 from benchmarks.speed import bare_rls, interleaved  # noqa: E402
 from magsphere import simulation as sim  # noqa: E402
@@ -400,38 +399,50 @@ def tables(all_runs: dict[str, list[Run]], methods: Sequence[Method]) -> dict[st
 
 
 # ------------------------------------------------------------------ drift diagnostic
-DRIFT_CONFIGS = ((1.0, 2000.0), (0.999, 2000.0), (0.999, 200.0), (0.999, 0.0), (0.9995, 0.0))
+#: (label, EstimatorConfig overrides) of the drift diagnostic; the first is the default.
+DRIFT_CONFIGS: tuple[tuple[str, dict], ...] = (
+    ("default (drift tracking, memory 1000 once detected)", {}),
+    ("drift tracking off", {"drift_memory_samples": 0}),
+    ("tracking, memory 500 once detected", {"drift_memory_samples": 500.0}),
+    ("fixed forgetting 0.999 (memory 1000), prior capped", {"forgetting_factor": 0.999}),
+    ("fixed forgetting 0.999, no prior", {"forgetting_factor": 0.999,
+                                          "prior_weight_samples": 0.0}),
+)
 
 
 def drift_forgetting(seeds: int, n: int) -> str:
-    """The drift row again, magsphere online with forgetting (not the default configuration).
-
-    (forgetting_factor, prior_weight_samples) pairs of :data:`DRIFT_CONFIGS`; the
-    first is the default configuration.
-    """
+    """The drift row again, magsphere online in the configurations of :data:`DRIFT_CONFIGS`."""
     row = next(r for r in ROWS if r.drift)
     rows = []
-    for lam, prior in DRIFT_CONFIGS:
-        errs, offs = [], []
+    for label, overrides in DRIFT_CONFIGS:
+        errs, offs, found = [], [], []
         for seed in range(seeds):
             rng = np.random.default_rng([ROWS.index(row), seed])
             rec = row.build(rng, n)
             ev = rec.subset(slice(-int(DRIFT_EVAL_SECONDS * DRIFT_RATE_HZ), None))
-            cfg = EstimatorConfig(forgetting_factor=lam, prior_weight_samples=prior)
-            try:
-                off, mat = magsphere_online.calibrate(np.array(rec.raw), None, F_UT, config=cfg)
-            except CalibrationFailed:
+            est = OnlineCalibrator(EstimatorConfig(**overrides), field_strength=F_UT)
+            step = int(10 * DRIFT_RATE_HZ)  # 10 s pieces: when the drift was detected
+            raw = np.array(rec.raw)
+            detected = None
+            for i in range(0, raw.shape[0], step):
+                est.update_many(raw[i:i + step])
+                if est.n_drift_switches and detected is None:
+                    detected = (i + step) / DRIFT_RATE_HZ
+            found.append("never" if detected is None else f"{detected:.0f} s")
+            est.finish()
+            cal = est.calibration
+            if cal is None:
                 errs.append(None)
                 continue
-            h, _, oe = _score(off, mat, rec, ev, rec.distortion.offset + rec.offset_drift[-1])
+            h, _, oe = _score(cal.offset, cal.matrix, rec, ev,
+                              rec.distortion.offset + rec.offset_drift[-1])
             errs.append(h)
             offs.append(oe)
-        memory = "all samples" if lam >= 1.0 else (
-            f"{1 / (1 - lam):.0f} samples = {1 / (1 - lam) / DRIFT_RATE_HZ:.0f} s")
-        rows.append([f"{lam:g}", memory, f"{prior:g}", heading_cell(errs),
-                     _fmt(statistics.median(offs)) if offs else "fail"])
-    return table(["forgetting_factor", "memory", "prior_weight_samples",
-                  "heading RMS deg (last 30 s)", "offset error % of F"], rows)
+        when = ", ".join(found)
+        rows.append([label, heading_cell(errs), _fmt(statistics.median(offs)) if offs else "fail",
+                     when])
+    return table(["magsphere online configuration", "heading RMS deg (last 30 s)",
+                  "offset error % of F", "drift detected after"], rows)
 
 
 # ------------------------------------------------------------------ timing
