@@ -51,6 +51,15 @@ class History(Generic[T]):
             del self._t[:cut]
             del self._items[:cut]
 
+    def newest_t(self) -> float | None:
+        """Time of the newest sample kept (None when empty)."""
+        return self._t[-1] if self._t else None
+
+    def clear(self) -> None:
+        """Forget every sample (a clock reset of the stream: a new time base)."""
+        self._t.clear()
+        self._items.clear()
+
     def latest_not_newer(self, t_s: float, max_gap_s: float | None = None) -> T | None:
         """The newest sample with t <= t_s (None if none, or older than max_gap_s)."""
         i = bisect.bisect_right(self._t, t_s)

@@ -199,6 +199,7 @@ class Service:
             convention=svc.convention, estimator=self.cfg.estimator,
             gyro=self.cfg.gyro if svc.gyro_fusion else None,
             declination_deg=self.declination_deg, pair_max_gap_s=svc.pair_max_gap_s,
+            checks=self.cfg.checks,
         )
         p = VehiclePipeline(settings)
         if self.estimator_thread is not None:
@@ -272,9 +273,12 @@ class Service:
         self.counters["used"] += 1
         return None
 
-    def _use_mag(self, p: VehiclePipeline, vehicle: str, s: MagSample) -> HeadingOutput:
+    def _use_mag(self, p: VehiclePipeline, vehicle: str, s: MagSample) -> HeadingOutput | None:
         self._catch_up(p, vehicle, s.t_s)
         out = p.on_mag(s)
+        if out is None:  # refused by the vehicle's sample checks ([checks])
+            self._dropped(p.last_fault or "mag_refused")
+            return None
         self.counters["used"] += 1
         for sink in self.sinks:
             _safe(sink.heading, vehicle, out)

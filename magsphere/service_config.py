@@ -215,6 +215,55 @@ class CanSection:
 
 
 @dataclass(frozen=True)
+class ChecksSection:
+    """``[checks]``: per-vehicle checks of the raw samples (magsphere/vehicle.py).
+
+    A sample a check refuses is counted (``dropped`` of the status by reason, and
+    ``faults`` of the vehicle) and skipped: not folded into the estimator, no
+    heading published for it. See docs/reliability.md.
+    """
+
+    #: A magnetometer that repeats exactly the same three values for this long (s of
+    #: sample time) is stuck; its samples are skipped ("mag_stuck") until the value
+    #: changes. 0 = no check.
+    stuck_s: float = 0.5
+    #: Full-scale range of the magnetometer (raw units): a sample with any axis at or
+    #: beyond +-mag_range is saturated ("mag_saturated"). 0 = unknown, no check.
+    mag_range: float = 0.0
+    #: A raw sample whose |field| is more than this many times the typical |field| of
+    #: the vehicle's recent raw samples is skipped ("mag_implausible"). > 1.
+    max_norm_ratio: float = 4.0
+    #: A raw sample up to this much older (s) than the newest one used is skipped
+    #: ("mag_time_backwards"; the same t and seq as the previous one: "mag_duplicate");
+    #: a larger step back is a clock reset of the sensor ("mag_clock_resets"), and
+    #: the sample is used. > 0.
+    clock_reset_s: float = 2.0
+    #: A step forward in sample time longer than this (s) is counted as a gap
+    #: ("mag_gaps"); the sample is used. > 0.
+    gap_s: float = 5.0
+    #: Sensor id of the vehicle's magnetometer; raw samples with another id are
+    #: skipped ("mag_wrong_sensor"). -1 = the id of the vehicle's first raw sample.
+    sensor_id: int = -1
+    #: The same for the accelerometer and gyro ("accel_wrong_sensor",
+    #: "gyro_wrong_sensor"). -1 = the id of the first sample of each stream.
+    imu_sensor_id: int = -1
+
+    def __post_init__(self) -> None:
+        for name in ("stuck_s", "mag_range"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ConfigError(f"checks.{name}: must be >= 0, got {v!r}")
+        if not (math.isfinite(self.max_norm_ratio) and self.max_norm_ratio > 1):
+            raise ConfigError(f"checks.max_norm_ratio: must be > 1, got {self.max_norm_ratio!r}")
+        _positive("checks.clock_reset_s", self.clock_reset_s)
+        _positive("checks.gap_s", self.gap_s)
+        for name in ("sensor_id", "imu_sensor_id"):
+            v = getattr(self, name)
+            if not -1 <= v <= 65535:
+                raise ConfigError(f"checks.{name}: must be -1 or in [0, 65535], got {v!r}")
+
+
+@dataclass(frozen=True)
 class VizSection:
     """``[viz]``: live Rerun view per vehicle (none by default).
 
@@ -269,6 +318,7 @@ class ServiceConfig:
     gyro: HeadingFilterConfig = field(default_factory=HeadingFilterConfig)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     viz: VizSection = field(default_factory=VizSection)
+    checks: ChecksSection = field(default_factory=ChecksSection)
 
 
 def _one_of(name: str, value: str, allowed: tuple[str, ...]) -> None:

@@ -3,6 +3,13 @@
 Transport-independent: it takes the typed samples of :mod:`online.types` (already
 mapped into the body frame FRD) and returns :class:`online.types.HeadingOutput`.
 The service owns one per vehicle (fleet mode: created on the first frame).
+
+Sample checks (``[checks]`` of the service config, docs/reliability.md): a raw
+sample from another sensor, stepping back in time, duplicated, all zero,
+saturated, stuck or of implausible magnitude is counted by reason in ``faults``
+and skipped: it is not folded into the estimator and no heading answers it
+(``on_mag`` returns None, ``last_fault`` names the reason). Gaps, sensor clock
+resets and changes of the sample rate are counted, and the samples are used.
 """
 
 from __future__ import annotations
@@ -16,6 +23,7 @@ from dataclasses import dataclass
 
 from magsphere.pairing import History
 from magsphere.persistence import PersistError, load_calibration, save_calibration
+from magsphere.service_config import ChecksSection
 from online.config import EstimatorConfig
 from online.estimator import OnlineCalibrator
 from online.heading import magnetic_heading_deg_scalar, true_heading_deg_scalar
@@ -34,6 +42,25 @@ log = logging.getLogger(__name__)
 #: Seconds between two attempts to persist after a failure (disk full, read-only).
 PERSIST_RETRY_S = 10.0
 
+#: Raw samples whose |field| gives the first reference of the magnitude check (their
+#: median), and the weight of each later plausible sample in the running reference.
+NORM_SEED_SAMPLES = 25
+NORM_REF_WEIGHT = 0.01
+#: Implausible samples in a row after which the magnitude reference is learned
+#: anew (the field really changed, e.g. a new magnetised part near the sensor).
+NORM_RESEED_AFTER = 250
+#: Raw samples per block of the sample-rate watch; a rate change is counted when
+#: two blocks in a row agree on a mean interval more than RATE_CHANGE_FACTOR away
+#: from the settled one.
+RATE_BLOCK = 50
+RATE_CHANGE_FACTOR = 1.5
+
+#: Every reason a sample can be refused or flagged (keys of ``faults``).
+FAULTS = ("mag_wrong_sensor", "mag_duplicate", "mag_time_backwards", "mag_zero",
+          "mag_saturated", "mag_stuck", "mag_implausible", "mag_clock_resets", "mag_gaps",
+          "mag_rate_changes", "mag_norm_reference_resets", "accel_wrong_sensor",
+          "accel_zero", "accel_clock_resets", "gyro_wrong_sensor", "gyro_clock_resets")
+
 
 @dataclass(frozen=True)
 class VehicleSettings:
@@ -48,6 +75,7 @@ class VehicleSettings:
     gyro: HeadingFilterConfig | None
     declination_deg: float | None
     pair_max_gap_s: float
+    checks: ChecksSection = ChecksSection()
 
 
 class VehiclePipeline:
@@ -64,6 +92,23 @@ class VehiclePipeline:
             "mag_in": 0, "accel_in": 0, "gyro_in": 0, "headings_out": 0, "level_assumed": 0,
             "persisted": 0, "persist_failures": 0, "mag_out_of_order": 0,
         }
+        self.faults: dict[str, int] = dict.fromkeys(FAULTS, 0)
+        #: Why the last refused raw sample was refused (a key of faults).
+        self.last_fault: str | None = None
+        ck = self.checks = settings.checks
+        self._mag_sid = ck.sensor_id
+        self._imu_sid = {"accel": ck.imu_sensor_id, "gyro": ck.imu_sensor_id}
+        self._last_seq = -1
+        self._run_field: tuple[float, float, float] | None = None  # stuck watch
+        self._run_t0 = 0.0
+        self._norm2_ref: float | None = None  # running |field|^2 of plausible samples
+        self._norm_seed: list[float] = []
+        self._implausible_run = 0
+        self._ratio2 = ck.max_norm_ratio ** 2
+        self._rate_n = 0  # sample-rate watch: intervals in the block, their sum
+        self._rate_sum = 0.0
+        self._dt_ref: float | None = None  # settled mean interval (s)
+        self._dt_pending: float | None = None
         self.persist_error: str | None = None
         self._persist_due_at = 0.0
         self._dirty = False
@@ -125,19 +170,104 @@ class VehiclePipeline:
     # ----------------------------------------------------------------- inputs
     def on_accel(self, s: AccelSample) -> None:
         self.counters["accel_in"] += 1
-        self.accel.add(s)
+        if self._imu_ok("accel", s.sensor_id, s.t_s, self.accel):
+            ax, ay, az = s.accel
+            if ax == 0.0 and ay == 0.0 and az == 0.0:  # a dead sensor (or free fall)
+                self.faults["accel_zero"] += 1
+                return
+            self.accel.add(s)
 
     def on_gyro(self, s: GyroSample) -> None:
         self.counters["gyro_in"] += 1
-        self.gyro.add(s)
+        if self._imu_ok("gyro", s.sensor_id, s.t_s, self.gyro):
+            self.gyro.add(s)
 
-    def on_mag(self, s: MagSample) -> HeadingOutput:
-        """Use one raw sample; returns the heading output answering it."""
+    def _imu_ok(self, kind: str, sid: int, t_s: float, hist: History) -> bool:
+        """Sensor id check and clock-reset watch of an accelerometer or gyro sample."""
+        want = self._imu_sid[kind]
+        if sid != want:
+            if want >= 0:
+                self.faults[f"{kind}_wrong_sensor"] += 1
+                return False
+            self._imu_sid[kind] = sid
+        newest = hist.newest_t()
+        if newest is not None and t_s < newest - self.checks.clock_reset_s:
+            self.faults[f"{kind}_clock_resets"] += 1  # the sensor restarted its clock
+            hist.clear()
+        return True
+
+    def _refuse(self, reason: str) -> None:
+        self.faults[reason] += 1
+        self.last_fault = reason
+
+    def on_mag(self, s: MagSample) -> HeadingOutput | None:
+        """Use one raw sample; returns the heading output answering it, or None when
+        a sample check refused it (counted in faults, reason in last_fault)."""
         self.counters["mag_in"] += 1
-        if s.t_s < self._last_mag_t:
-            self.counters["mag_out_of_order"] += 1
-        self._last_mag_t = max(self._last_mag_t, s.t_s)
-        acc = self.accel.latest_not_newer(s.t_s, self.settings.pair_max_gap_s)
+        ck = self.checks
+        sid = s.sensor_id
+        if sid != self._mag_sid:
+            if self._mag_sid >= 0:
+                return self._refuse("mag_wrong_sensor")
+            self._mag_sid = sid
+        t = s.t_s
+        last = self._last_mag_t
+        if t <= last:
+            if t < last:
+                self.counters["mag_out_of_order"] += 1
+            if t == last and s.seq == self._last_seq:
+                return self._refuse("mag_duplicate")
+            if last - t <= ck.clock_reset_s:
+                if t < last:
+                    return self._refuse("mag_time_backwards")
+            else:  # a big step back: the sensor restarted its clock; a new time base
+                self.faults["mag_clock_resets"] += 1
+                self._run_field = None
+                self._rate_n, self._rate_sum = 0, 0.0
+        else:
+            dt = t - last
+            if dt > ck.gap_s:
+                if last > -math.inf:
+                    self.faults["mag_gaps"] += 1
+                self._run_field = None  # a value repeated across a gap is not "stuck"
+                self._rate_n, self._rate_sum = 0, 0.0
+            else:
+                self._rate_n += 1
+                self._rate_sum += dt
+                if self._rate_n >= RATE_BLOCK:
+                    self._rate_block()
+        self._last_mag_t = t
+        self._last_seq = s.seq
+        f = s.field
+        fx, fy, fz = f
+        if fx == 0.0 and fy == 0.0 and fz == 0.0:
+            return self._refuse("mag_zero")
+        r = ck.mag_range
+        if r and (abs(fx) >= r or abs(fy) >= r or abs(fz) >= r):
+            return self._refuse("mag_saturated")
+        if f == self._run_field:
+            if ck.stuck_s and t - self._run_t0 >= ck.stuck_s:
+                return self._refuse("mag_stuck")
+        else:
+            self._run_field = f
+            self._run_t0 = t
+        n2 = fx * fx + fy * fy + fz * fz
+        ref = self._norm2_ref
+        if ref is None:
+            self._norm_seed.append(n2)
+            if len(self._norm_seed) >= NORM_SEED_SAMPLES:
+                self._norm2_ref = sorted(self._norm_seed)[len(self._norm_seed) // 2]
+                self._norm_seed = []
+        elif n2 > self._ratio2 * ref:
+            self._implausible_run += 1
+            if self._implausible_run >= NORM_RESEED_AFTER:
+                self.faults["mag_norm_reference_resets"] += 1
+                self._norm2_ref, self._implausible_run = None, 0
+            return self._refuse("mag_implausible")
+        else:
+            self._norm2_ref = ref + NORM_REF_WEIGHT * (n2 - ref)
+            self._implausible_run = 0
+        acc = self.accel.latest_not_newer(t, self.settings.pair_max_gap_s)
         est = self.estimator
         est.update(s.field, None if acc is None else acc.accel)
         cal = est.calibration
@@ -147,6 +277,30 @@ class VehiclePipeline:
         out = self._heading(s, cal, acc)
         self.counters["headings_out"] += 1
         return out
+
+    def _rate_block(self) -> None:
+        """End of a block of the sample-rate watch (see RATE_BLOCK)."""
+        m = self._rate_sum / self._rate_n
+        self._rate_n, self._rate_sum = 0, 0.0
+        ref = self._dt_ref
+        if ref is None:
+            self._dt_ref = m
+            return
+        if ref / RATE_CHANGE_FACTOR <= m <= ref * RATE_CHANGE_FACTOR:
+            self._dt_pending = None
+            return
+        p = self._dt_pending
+        if p is not None and p / 1.2 <= m <= p * 1.2:  # two blocks agree: a new rate
+            self.faults["mag_rate_changes"] += 1
+            self._dt_ref, self._dt_pending = m, None
+            log.info("%s: raw sample rate changed to %.1f Hz", self.settings.vehicle, 1.0 / m)
+        else:
+            self._dt_pending = m
+
+    @property
+    def mag_rate_hz(self) -> float | None:
+        """The settled raw sample rate (Hz of sample time), None before one block."""
+        return None if not self._dt_ref else 1.0 / self._dt_ref
 
     def calibration_changed(self) -> Calibration | None:
         """The calibration in force if it changed since the last call, else None."""
@@ -216,6 +370,8 @@ class VehiclePipeline:
             "estimator": {k: v for k, v in dataclasses.asdict(st).items()
                           if isinstance(v, (int, float))},
             "counters": dict(self.counters),
+            "faults": dict(self.faults),
+            "mag_rate_hz": self.mag_rate_hz,
             "persist_error": self.persist_error,
             "warm_start_error": self.warm_start_error,
         }
