@@ -564,3 +564,23 @@ def test_cold_start_spike_in_an_empty_direction_is_purged(seed):
         cal = _run(r).calibration
         errs.append(sim.heading_error_deg(cal.offset, cal.matrix, clean).rms_deg)
     assert errs[1] < 1.1 * errs[0], errs
+
+
+def test_offset_shift_regression_recovers_a_known_shift():
+    from online.drift import is_drift, offset_shift
+
+    rng = np.random.default_rng(11)
+    d = rng.normal(size=(500, 3))
+    d /= np.linalg.norm(d, axis=1)[:, None]
+    w = np.diag([1.1, 0.9, 1.0]) / 40.0  # unit field = w @ (raw - offset)
+    offset = np.array([5.0, -3.0, 2.0])
+    delta = np.array([0.004, -0.002, 0.003])  # in units of F
+    raw = offset + np.linalg.solve(w, (d + delta + 0.002 * rng.normal(size=d.shape)).T).T
+    sh = offset_shift(raw, offset, w)
+    assert np.allclose(sh.shift, delta, atol=5e-4) and sh.sigmas > 20 and sh.coverage > 0.9
+    assert sh.misfit < 0.001
+    assert is_drift(sh, 0.001, 6.0, 0.3, 3.0)
+    # the same samples on a narrow arc: not enough directions to call it drift
+    cap = offset_shift(raw[d[:, 2] > 0.5], offset, w)
+    assert cap is not None and cap.coverage < 0.3
+    assert not is_drift(cap, 0.001, 6.0, 0.3, 3.0)
