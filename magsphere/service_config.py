@@ -241,6 +241,12 @@ class ChecksSection:
     #: A step forward in sample time longer than this (s) is counted as a gap
     #: ("mag_gaps"); the sample is used. > 0.
     gap_s: float = 5.0
+    #: Relative tolerance of |corrected field| around the calibration's field strength:
+    #: outside [1 - tol, 1 + tol] the field is disturbed and the heading of that sample
+    #: is published as null ("heading_withheld_field"; the sample still goes to the
+    #: estimator, which gates it itself). Not applied with gyro fusion (the filter
+    #: rejects such transients). 0 = no check.
+    field_tolerance: float = 0.15
     #: Sensor id of the vehicle's magnetometer; raw samples with another id are
     #: skipped ("mag_wrong_sensor"). -1 = the id of the vehicle's first raw sample.
     sensor_id: int = -1
@@ -249,7 +255,7 @@ class ChecksSection:
     imu_sensor_id: int = -1
 
     def __post_init__(self) -> None:
-        for name in ("stuck_s", "mag_range"):
+        for name in ("stuck_s", "mag_range", "field_tolerance"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ConfigError(f"checks.{name}: must be >= 0, got {v!r}")

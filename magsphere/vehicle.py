@@ -59,7 +59,8 @@ RATE_CHANGE_FACTOR = 1.5
 FAULTS = ("mag_wrong_sensor", "mag_duplicate", "mag_time_backwards", "mag_zero",
           "mag_saturated", "mag_stuck", "mag_implausible", "mag_clock_resets", "mag_gaps",
           "mag_rate_changes", "mag_norm_reference_resets", "accel_wrong_sensor",
-          "accel_zero", "accel_clock_resets", "gyro_wrong_sensor", "gyro_clock_resets")
+          "accel_zero", "accel_clock_resets", "gyro_wrong_sensor", "gyro_clock_resets",
+          "heading_withheld_field")
 
 
 @dataclass(frozen=True)
@@ -105,6 +106,8 @@ class VehiclePipeline:
         self._norm_seed: list[float] = []
         self._implausible_run = 0
         self._ratio2 = ck.max_norm_ratio ** 2
+        self._field_lo2 = (1.0 - min(ck.field_tolerance, 1.0)) ** 2
+        self._field_hi2 = (1.0 + ck.field_tolerance) ** 2
         self._rate_n = 0  # sample-rate watch: intervals in the block, their sum
         self._rate_sum = 0.0
         self._dt_ref: float | None = None  # settled mean interval (s)
@@ -328,6 +331,16 @@ class VehiclePipeline:
         cx = m00 * fx + m01 * fy + m02 * fz
         cy = m10 * fx + m11 * fy + m12 * fz
         cz = m20 * fx + m21 * fy + m22 * fz
+        if self.filter is None and self.checks.field_tolerance:
+            # |corrected| off the expected F: a disturbance bends the field, the heading
+            # would be wrong with the calibration's confidence. Withheld (the gyro
+            # filter, when on, bridges such transients itself).
+            f2 = cal.field_strength * cal.field_strength
+            n2 = cx * cx + cy * cy + cz * cz
+            if n2 < self._field_lo2 * f2 or n2 > self._field_hi2 * f2:
+                self.faults["heading_withheld_field"] += 1
+                return HeadingOutput(s.t_s, s.seq, None, None, None, state, (cx, cy, cz),
+                                     units, acc is None)
         if acc is None:
             self.counters["level_assumed"] += 1
             heading = magnetic_heading_deg_scalar(cx, cy, cz)

@@ -290,20 +290,57 @@ def test_huge_values_are_refused(scale) -> None:
     _check(svc, sink, "mag_implausible", len(huge), set(range(N)) - set(huge))
 
 
-def test_huge_values_without_the_check_publish_wrong_headings() -> None:
-    """What the magnitude check prevents: a spike's heading published with the
-    calibration's confidence (the estimator alone keeps its fit, not the output)."""
+def test_huge_values_without_the_checks_publish_wrong_headings() -> None:
+    """What the magnitude checks prevent: a spike's heading published with the
+    calibration's confidence (the estimator alone keeps its fit, not the output).
+    Either check alone keeps every spike from being published as a heading."""
     pairs = _pairs()
     huge = list(range(SEG.start, SEG.stop, 7))
     rng = np.random.default_rng(1)
     for i in huge:  # 30x spikes in random directions
         v = rng.normal(size=3)
         _replace_mag(pairs, i, field=tuple(np.asarray(pairs[i][1].field) + 30.0 * F * v))
-    svc0, sink0 = _run(pairs, ChecksSection(max_norm_ratio=1e150))
+    svc0, sink0 = _run(pairs, ChecksSection(max_norm_ratio=1e150, field_tolerance=0.0))
     assert len(sink0.outs) == N
     assert _err_deg(sink0.outs, set(huge)).max() > 20.0
-    svc, sink = _run(pairs)
+    assert all(o.uncertainty_deg is not None for o in sink0.outs if o.seq in huge)
+    # the raw magnitude check alone: refused, no heading
+    svc, sink = _run(pairs, ChecksSection(field_tolerance=0.0))
     _check(svc, sink, "mag_implausible", len(huge), set(range(N)) - set(huge))
+    # the corrected-field check alone: answered with a null heading
+    svc1, sink1 = _run(pairs, ChecksSection(max_norm_ratio=1e150))
+    assert svc1.vehicles["o"].faults["heading_withheld_field"] == len(huge)
+    nulls = {o.seq for o in sink1.outs if o.heading_deg is None and o.seq >= SEG.start}
+    assert nulls == set(huge)
+    cal1 = svc1.vehicles["o"].estimator.calibration
+    assert _heading_delta_deg(cal1, _clean()[0].vehicles["o"].estimator.calibration) <= 0.5
+
+
+def test_disturbance_burst_headings_are_withheld_not_published_wrong() -> None:
+    """A 40 % field disturbance for 4 s (a truck alongside): the samples whose
+    |corrected| leaves F by more than checks.field_tolerance get a null heading."""
+    from magsphere import simulation as sim
+
+    d = _drive()
+    rec = sim.add_burst(d.rec, float(d.rec.t_s[SEG.start]), 4.0, rel=0.4,
+                        rng=np.random.default_rng(4))
+    pairs = _pairs()
+    for i in np.nonzero(rec.disturbed)[0]:
+        _replace_mag(pairs, int(i), field=tuple(rec.raw[i]))
+    burst = set(np.nonzero(rec.disturbed)[0].tolist())
+    assert len(burst) == 200
+    svc0, sink0 = _run(pairs, ChecksSection(field_tolerance=0.0))
+    wrong0 = _err_deg(sink0.outs, burst)
+    svc, sink = _run(pairs)
+    withheld = {o.seq for o in sink.outs if o.heading_deg is None and o.seq >= SEG.start}
+    assert withheld <= burst and withheld  # only disturbed samples lose their heading
+    assert svc.vehicles["o"].faults["heading_withheld_field"] == len(withheld)
+    wrong = _err_deg(sink.outs, burst)
+    # fewer wrong headings published than without the check
+    assert np.count_nonzero(wrong > 5.0) < np.count_nonzero(wrong0 > 5.0)
+    assert len(sink.outs) == N  # every sample answered (null or not)
+    cal = svc.vehicles["o"].estimator.calibration
+    assert _heading_delta_deg(cal, _clean()[0].vehicles["o"].estimator.calibration) <= 0.5
 
 
 def test_a_lasting_change_of_magnitude_is_learned_anew() -> None:

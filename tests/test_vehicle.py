@@ -13,6 +13,7 @@ from scipy.spatial.transform import Rotation
 
 from magsphere import simulation as sim
 from magsphere.persistence import load_calibration, save_calibration
+from magsphere.service_config import ChecksSection
 from magsphere.vehicle import PERSIST_RETRY_S, VehiclePipeline, VehicleSettings
 from online.config import EstimatorConfig
 from online.heading import magnetic_heading_deg
@@ -57,7 +58,10 @@ def test_headings_converge_and_calibration_is_persisted(tmp_path):
     assert stored is not None
     assert np.allclose(stored.matrix, p.estimator.calibration.matrix)
     # the published heading is the tilt-compensated heading of the corrected sample
+    # (of another sensor's samples here: |corrected| is off F, so the field check,
+    # which would withhold these headings, is off)
     more = sim.tumble(300, rng, distortion=sim.Distortion.random(rng, F))
+    p.checks = ChecksSection(field_tolerance=0.0)
     for i in range(len(more)):
         p.on_accel(AccelSample(100.0 + i, i, more.accel[i]))
         out = p.on_mag(MagSample(100.0 + i, i, more.raw[i]))
