@@ -10,8 +10,12 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import re
 import shutil
+import signal
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -19,6 +23,7 @@ from pathlib import Path
 import pytest
 
 from magsphere import simulate
+from magsphere.persistence import load_calibration
 from magsphere.service import Service
 from magsphere.service_config import ServiceConfig, ServiceSection, ZenohSection
 from magsphere.zenoh_frontend import ZenohFrontend
@@ -148,6 +153,74 @@ def test_sensor_peer_goes_away_and_comes_back() -> None:
         c = conn()
         assert c["connected"] == 3 and c["disconnected"] == 3 and c["outages"] == 3
         assert c["outage_s"] >= 0.4
+
+
+def _env() -> dict[str, str]:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        env[var] = "1"
+    return env
+
+
+def _start_service(port: int, state: Path, log: Path) -> subprocess.Popen:
+    with open(log, "ab") as f:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "magsphere", "run", "--listen", ep(port), "--vehicle", VEHICLE,
+             "--state-dir", str(state), "--field-strength", str(F)],
+            cwd=ROOT, env=_env(), stdout=subprocess.DEVNULL, stderr=f)
+    n = log.read_text().count("magsphere running")
+    ok = _wait(lambda: log.read_text().count("magsphere running") > n or proc.poll() is not None,
+               30.0)
+    assert ok and proc.poll() is None, log.read_text()[-3000:]
+    return proc
+
+
+def test_service_killed_and_restarted_the_sensor_session_reconnects(tmp_path) -> None:
+    """``magsphere run`` is killed (-9) mid-drive and started again on the same port
+    and state folder: the sensor's peer session (kept open all along) reconnects by
+    itself, the headings come back, accepted from the first one (the calibration
+    persisted before the crash), and the sensor side counts the outage."""
+    port, state, log = 17620, tmp_path / "state", tmp_path / "service.log"
+    drive = simulate.make_drive("figure8+level", 2400, 5)
+    proc = _start_service(port, state, log)
+    sensor = Sensor(port)
+    try:
+        assert sensor.raw.wait_matching(20.0)
+        sensor.send(drive, range(0, 1200))
+        assert _wait(lambda: len(sensor.heading_seqs()) >= 1200, 30.0)
+        assert json.loads(sensor.headings.snapshot()[-1])["state"] == "accepted"
+        record = state / f"{VEHICLE}.calibration.json"
+        assert _wait(record.exists, 10.0)
+        proc.kill()  # SIGKILL: no clean shutdown
+        proc.wait(10.0)
+        assert _wait(lambda: sensor.link.connections()["outages"] == 1, 10.0)
+        assert load_calibration(str(record)) is not None  # intact after kill -9
+        sensor.send(drive, range(1200, 1250))  # nobody there: lost, and no error here
+        proc = _start_service(port, state, log)
+        assert _wait(lambda: sensor.link.connections()["connected"] == 2, 20.0)
+        assert sensor.raw.wait_matching(20.0)
+        n0 = len(sensor.heading_seqs())
+        sensor.send(drive, range(1250, 2400))
+        assert _wait(lambda: len(sensor.heading_seqs()) >= n0 + 1150, 30.0)
+        after = [json.loads(p) for p in sensor.headings.snapshot()[n0:]]
+        assert [h["seq"] for h in after] == list(range(1250, 2400))
+        assert after[0]["state"] == "accepted" and after[0]["heading_deg"] is not None
+        assert sensor.heading_seqs()[:1200] == list(range(1200))
+        c = sensor.link.connections()
+        assert c["connected"] == 2 and c["disconnected"] == 1 and c["outages"] == 1
+        assert c["outage_s"] > 0 and not c["in_outage"]
+    finally:
+        sensor.close()
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(20.0)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(10.0)
+    assert proc.returncode == 0, log.read_text()[-3000:]
+    assert "warm start" in log.read_text()
 
 
 # --------------------------------------------------------------------------- auth
