@@ -36,8 +36,9 @@ class EstimatorConfig:
     #: the noise at O(sigma^2), which on a partial sphere moves the centre along
     #: the covered cap (hemisphere, 10 seeds: 1.21 x the Cramér-Rao bound without,
     #: 1.04 x with). The noise variance is estimated from the fit's own residual
-    #: this many times (rounds, each on the corrected fit); 0 disables it.
-    noise_bias_rounds: int = 2
+    #: this many times (rounds, each on the corrected fit; a second round changed
+    #: no benchmark row); 0 disables it.
+    noise_bias_rounds: int = 1
     #: Drift tracking (a temperature-driven offset drift; :mod:`online.drift`).
     #: At every evaluation under a full-ellipsoid calibration in force, the recent
     #: samples (those in directions the calibration was fitted on) have their

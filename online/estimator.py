@@ -219,6 +219,7 @@ class OnlineCalibrator:
         self._drift = drift.DriftStep(drift.DriftMode.STATIC, 0, 0)
         self.last_drift_shift: drift.OffsetShift | None = None
         self.n_drift_switches = 0
+        self._drift_checked_at = -(1 << 62)  # sample position of the latest check
         # state
         self.state = EstimatorState.COLLECTING
         self.reason = Reason.TOO_FEW_SAMPLES
@@ -775,6 +776,9 @@ class OnlineCalibrator:
                 or cal.model is not FitModel.ELLIPSOID):
             self._drift = replace(self._drift, hits=0, last_hit=None)
             return ""
+        if self.n_decided - self._drift_checked_at < cfg.recent_samples:
+            return ""  # once per set of recent samples: a check sooner sees the same ones
+        self._drift_checked_at = self.n_decided
         self._flush()
         recent = self._recent_samples()
         if self._gate_cells is not None:

@@ -86,17 +86,7 @@ for _a, _rows in enumerate((
     _DPSI_D[_a, 5 + _a] = 2.0
 
 
-def noise_information(z: np.ndarray) -> np.ndarray:
-    """The noise part of Z per unit noise variance, N (10, 10).
-
-    For samples u + n with isotropic noise of variance sigma^2 per axis (normalised
-    units), E[Z] = Z_clean + sigma^2 N + O(sigma^4), with
-    N = sum_k w_k (J_k J_k^T + h psi_k^T + psi_k h^T), J_k = d psi / d u at u_k
-    (10, 3) and h = E[psi(u + n) - psi(u)] / sigma^2 = 3 e_9 (the |u|^2 entry).
-    J is linear in u, so N follows from the first and second moments of the
-    samples, which Z holds (:func:`moments`): no per-sample work. Evaluated at the
-    noisy samples the error is O(sigma^4).
-    """
+def _noise_information_slow(z: np.ndarray) -> np.ndarray:
     n, s1, s2 = moments(z)
     out = np.zeros((N_AUG, N_AUG))
     for c, d in zip(_DPSI_C, _DPSI_D, strict=True):
@@ -106,6 +96,20 @@ def noise_information(z: np.ndarray) -> np.ndarray:
     out[:, 9] += 3.0 * s_psi
     out[9, :] += 3.0 * s_psi
     return out
+
+
+def noise_information(z: np.ndarray) -> np.ndarray:
+    """The noise part of Z per unit noise variance, N (10, 10).
+
+    For samples u + n with isotropic noise of variance sigma^2 per axis (normalised
+    units), E[Z] = Z_clean + sigma^2 N + O(sigma^4), with
+    N = sum_k w_k (J_k J_k^T + h psi_k^T + psi_k h^T), J_k = d psi / d u at u_k
+    (10, 3) and h = E[psi(u + n) - psi(u)] / sigma^2 = 3 e_9 (the |u|^2 entry).
+    J is linear in u, so N is a fixed linear map of the first and second moments
+    of the samples, i.e. of the column sum w psi that Z holds (:func:`moments`):
+    no per-sample work. Evaluated at the noisy samples the error is O(sigma^4).
+    """
+    return _NOISE_MAP @ z[:, 8]
 
 
 def debiased(z: np.ndarray, z_data: np.ndarray, rounds: int) -> tuple[np.ndarray, float]:
@@ -272,3 +276,18 @@ def transform_information(z: np.ndarray, lmat: np.ndarray) -> np.ndarray:
     li = np.linalg.inv(lmat)
     zn = li @ z @ li.T
     return 0.5 * (zn + zn.T)
+
+
+def _noise_map() -> np.ndarray:
+    """(10, 10, 10): N = map @ z[:, 8] (N is linear in the column sum w psi)."""
+    out = np.empty((N_AUG, N_AUG, N_AUG))
+    for k in range(N_AUG):
+        z = np.zeros((N_AUG, N_AUG))
+        z[k, 8] = z[8, k] = 1.0
+        if k == 8:
+            z[8, 8] = 1.0
+        out[:, :, k] = _noise_information_slow(z)
+    return out
+
+
+_NOISE_MAP = _noise_map()

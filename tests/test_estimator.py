@@ -483,12 +483,13 @@ def test_noise_bias_removed_on_a_hemisphere():
         rec = sim.hemisphere(20000, rng, distortion=sim.Distortion.random(rng, F_UT),
                              noise_rel=0.02)
         errs = {}
-        for rounds in (EstimatorConfig().noise_bias_rounds, 0):
+        default = EstimatorConfig().noise_bias_rounds
+        for rounds in (default, 0):
             cal = _run(rec.raw, config=EstimatorConfig(noise_bias_rounds=rounds)).calibration
             off = np.linalg.solve(rec.distortion.k, cal.offset - rec.distortion.offset)
             errs[rounds] = (sim.heading_error_deg(cal.offset, cal.matrix, rec).rms_deg,
                             float(np.linalg.norm(off)) / F_UT)
-        (h_on, off_on), (h_off, off_off) = errs[2], errs[0]
+        (h_on, off_on), (h_off, off_off) = errs[default], errs[0]
         assert h_on < 0.1 and off_on < 0.002, errs
         assert h_off > 0.25 and off_off > 0.005, errs  # what the correction removes
 
