@@ -231,7 +231,7 @@ class ChecksSection:
     #: beyond +-mag_range is saturated ("mag_saturated"). 0 = unknown, no check.
     mag_range: float = 0.0
     #: A raw sample whose |field| is more than this many times the typical |field| of
-    #: the vehicle's recent raw samples is skipped ("mag_implausible"). > 1.
+    #: the vehicle's recent raw samples is skipped ("mag_implausible"). In (1, 1e100].
     max_norm_ratio: float = 4.0
     #: A raw sample up to this much older (s) than the newest one used is skipped
     #: ("mag_time_backwards"; the same t and seq as the previous one: "mag_duplicate");
@@ -259,8 +259,9 @@ class ChecksSection:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ConfigError(f"checks.{name}: must be >= 0, got {v!r}")
-        if not (math.isfinite(self.max_norm_ratio) and self.max_norm_ratio > 1):
-            raise ConfigError(f"checks.max_norm_ratio: must be > 1, got {self.max_norm_ratio!r}")
+        if not (math.isfinite(self.max_norm_ratio) and 1 < self.max_norm_ratio <= 1e100):
+            raise ConfigError(f"checks.max_norm_ratio: must be in (1, 1e100], got "
+                              f"{self.max_norm_ratio!r}")
         _positive("checks.clock_reset_s", self.clock_reset_s)
         _positive("checks.gap_s", self.gap_s)
         for name in ("sensor_id", "imu_sensor_id"):

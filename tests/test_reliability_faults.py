@@ -300,7 +300,7 @@ def test_huge_values_without_the_checks_publish_wrong_headings() -> None:
     for i in huge:  # 30x spikes in random directions
         v = rng.normal(size=3)
         _replace_mag(pairs, i, field=tuple(np.asarray(pairs[i][1].field) + 30.0 * F * v))
-    svc0, sink0 = _run(pairs, ChecksSection(max_norm_ratio=1e150, field_tolerance=0.0))
+    svc0, sink0 = _run(pairs, ChecksSection(max_norm_ratio=1e100, field_tolerance=0.0))
     assert len(sink0.outs) == N
     assert _err_deg(sink0.outs, set(huge)).max() > 20.0
     assert all(o.uncertainty_deg is not None for o in sink0.outs if o.seq in huge)
@@ -308,7 +308,7 @@ def test_huge_values_without_the_checks_publish_wrong_headings() -> None:
     svc, sink = _run(pairs, ChecksSection(field_tolerance=0.0))
     _check(svc, sink, "mag_implausible", len(huge), set(range(N)) - set(huge))
     # the corrected-field check alone: answered with a null heading
-    svc1, sink1 = _run(pairs, ChecksSection(max_norm_ratio=1e150))
+    svc1, sink1 = _run(pairs, ChecksSection(max_norm_ratio=1e100))
     assert svc1.vehicles["o"].faults["heading_withheld_field"] == len(huge)
     nulls = {o.seq for o in sink1.outs if o.heading_deg is None and o.seq >= SEG.start}
     assert nulls == set(huge)
@@ -343,6 +343,14 @@ def test_disturbance_burst_headings_are_withheld_not_published_wrong() -> None:
     assert _heading_delta_deg(cal, _clean()[0].vehicles["o"].estimator.calibration) <= 0.5
 
 
+@pytest.mark.parametrize("value", [1.0, 0.5, 1e101, float("inf"), float("nan")])
+def test_impossible_max_norm_ratio_is_refused(value) -> None:
+    from online.config import ConfigError
+
+    with pytest.raises(ConfigError, match="checks.max_norm_ratio"):
+        ChecksSection(max_norm_ratio=value)
+
+
 def test_a_lasting_change_of_magnitude_is_learned_anew() -> None:
     """A field that stays 10x stronger (a new magnetised part) is refused only for
     NORM_RESEED_AFTER samples; then the magnitude reference is learned anew."""
@@ -356,3 +364,103 @@ def test_a_lasting_change_of_magnitude_is_learned_anew() -> None:
     assert faults["mag_norm_reference_resets"] == 1
     assert faults["mag_implausible"] == NORM_RESEED_AFTER
     assert len(sink.outs) == N - NORM_RESEED_AFTER
+
+
+# --------------------------------------------------------------------------- table
+# ``python tests/test_reliability_faults.py`` prints, for the faults above, what the
+# checks refuse and what happens with every check off (docs/reliability.md).
+
+
+def _faulty(name: str, sensor_id: int = 7):
+    """(pairs, checks to use) for one fault, as injected in the tests above."""
+    pairs = _pairs()
+    checks = ChecksSection()
+    if name == "stuck 6 s":
+        frozen = pairs[SEG.start][1].field
+        for i in range(SEG.start, SEG.start + 300):
+            _replace_mag(pairs, i, field=frozen)
+    elif name == "saturated 10 s":
+        rng_ = float(1.5 * np.abs(_drive().rec.raw).max())
+        for i in range(SEG.start, SEG.stop):
+            f = np.clip(np.asarray(pairs[i][1].field) + (3.0 * rng_, 0.0, 0.0), -rng_, rng_)
+            _replace_mag(pairs, i, field=tuple(f))
+        checks = ChecksSection(mag_range=rng_)
+    elif name == "clock back 0.8 s":
+        for i in range(SEG.start, SEG.start + 100):
+            a, m = pairs[i]
+            pairs[i] = (a, dataclasses.replace(m, t_s=m.t_s - 0.8))
+    elif name == "duplicates":
+        out = []
+        for i, p in enumerate(pairs):
+            out.append(p)
+            if SEG.start <= i < SEG.stop and (i - SEG.start) % 5 == 0:
+                out.append((None, p[1]))
+        pairs = out
+    elif name == "gap 5 min":
+        for i in range(SEG.start, N):
+            a, m = pairs[i]
+            pairs[i] = (dataclasses.replace(a, t_s=a.t_s + 300.0),
+                        dataclasses.replace(m, t_s=m.t_s + 300.0))
+    elif name == "other sensor":
+        for i in range(SEG.start, SEG.stop, 3):
+            f = np.asarray(pairs[i][1].field) * 0.6 + (20.0, -15.0, 5.0)
+            _replace_mag(pairs, i, field=tuple(f), sensor_id=sensor_id)
+    elif name == "all zero":
+        for i in range(SEG.start, SEG.stop, 4):
+            _replace_mag(pairs, i, field=(0.0, 0.0, 0.0))
+    elif name == "huge x1e6":
+        for i in range(SEG.start, SEG.stop, 7):
+            _replace_mag(pairs, i, field=tuple(np.asarray(pairs[i][1].field) * 1e6))
+    elif name == "spikes 30 F":
+        rng = np.random.default_rng(1)
+        for i in range(SEG.start, SEG.stop, 7):
+            v = rng.normal(size=3)
+            _replace_mag(pairs, i, field=tuple(np.asarray(pairs[i][1].field) + 30.0 * F * v))
+    elif name == "burst 40 % 4 s":
+        from magsphere import simulation as sim
+
+        d = _drive()
+        rec = sim.add_burst(d.rec, float(d.rec.t_s[SEG.start]), 4.0, rel=0.4,
+                            rng=np.random.default_rng(4))
+        for i in np.nonzero(rec.disturbed)[0]:
+            _replace_mag(pairs, int(i), field=tuple(rec.raw[i]))
+    return pairs, checks
+
+
+OFF = ChecksSection(stuck_s=0.0, max_norm_ratio=1e100, clock_reset_s=1e9, field_tolerance=0.0)
+
+
+def _table() -> None:
+    import sys
+
+    ref = _clean()[0].vehicles["o"].estimator.calibration
+    seg = set(range(SEG.start, SEG.stop))
+    sys.stdout.write("| fault | refused / withheld (checks on) | cal. delta on / off (deg) "
+                     "| headings > 5 deg off in the stretch, on / off |\n|---|---|---|---|\n")
+    for name in ("stuck 6 s", "saturated 10 s", "clock back 0.8 s", "duplicates", "gap 5 min",
+                 "other sensor", "all zero", "huge x1e6", "spikes 30 F", "burst 40 % 4 s"):
+        row = []
+        for ck in ("on", OFF):
+            if ck is OFF and name in ("duplicates", "all zero"):
+                row.append(("-", "n/a (always on)", "n/a"))
+                continue
+            # without the sensor id check the other sensor's samples look like ours
+            pairs, checks = _faulty(name, 7 if ck == "on" else 0)
+            ck = checks if ck == "on" else ck
+            try:
+                svc, sink = _run(pairs, ck)
+            except Exception as exc:  # noqa: BLE001 - reported in the table
+                row.append((f"raised {exc!r}", "-", "-"))
+                continue
+            v = svc.vehicles["o"]
+            faults = {k: n for k, n in v.faults.items() if n and k != "mag_rate_changes"}
+            cal = v.estimator.calibration
+            delta = _heading_delta_deg(cal, ref) if cal is not None else float("nan")
+            wrong = int(np.count_nonzero(_err_deg(sink.outs, seg) > 5.0))
+            row.append((faults, f"{delta:.3f}", wrong))
+        sys.stdout.write(f"| {name} | {row[0][0]} | {row[0][1]} / {row[1][1]} "
+                         f"| {row[0][2]} / {row[1][2]} |\n")
+
+
+if __name__ == "__main__":
+    _table()
