@@ -74,6 +74,8 @@ SEED = 3
 TARGET_P99_MS = 2.0
 TARGET_FPS = 20_000
 TARGET_VEHICLES = 200
+#: Extra arguments of every service child (``--service-config FILE`` adds --config FILE).
+SERVICE_ARGS: list[str] = []
 _HEADING_SEQ = struct.Struct("<I")  # binary heading frame: seq at byte 12 (header 4 + t 8)
 
 
@@ -121,10 +123,13 @@ class Child:
     proc: subprocess.Popen
     log_path: Path
     port: int
+    cpu_ready_s: float = float("nan")  # the child's CPU time (user + system) when ready
+    cpu_s: float = float("nan")  # CPU time from ready to just before stop()
 
     def final_counters(self) -> dict:
-        """received/used/dropped from the service's last log line (after stop())."""
-        out: dict = {}
+        """received/used/dropped from the service's last log line (after stop()), and
+        ``cpu_s``: the service's CPU time (all its threads) from ready to stop."""
+        out: dict = {"cpu_s": self.cpu_s}
         for line in reversed(self.log_path.read_text(errors="replace").splitlines()):
             m = re.search(r"in-service latency .*: p50 ([\d.]+) ms, p99 ([\d.]+) ms", line)
             if m and "service_p50_ms" not in out:
@@ -139,6 +144,7 @@ class Child:
     def stop(self) -> int:
         """SIGTERM, then SIGKILL after 10 s; the exit code."""
         if self.proc.poll() is None:
+            self.cpu_s = cpu_time_s(self.proc.pid) - self.cpu_ready_s
             self.proc.send_signal(signal.SIGTERM)
             try:
                 self.proc.wait(timeout=10)
@@ -154,6 +160,15 @@ def _env() -> dict[str, str]:
     return env
 
 
+def cpu_time_s(pid: int) -> float:
+    """User + system CPU time (s) of a process so far, all threads (/proc/PID/stat)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return float("nan")
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def _wait_for_line(child: Child, text: str, timeout_s: float = 20.0) -> None:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -161,6 +176,7 @@ def _wait_for_line(child: Child, text: str, timeout_s: float = 20.0) -> None:
             raise RuntimeError(f"child exited ({child.proc.returncode}):\n"
                                + child.log_path.read_text(errors="replace")[-3000:])
         if text in child.log_path.read_text(errors="replace"):
+            child.cpu_ready_s = cpu_time_s(child.proc.pid)
             return
         time.sleep(0.02)
     raise RuntimeError(f"child not ready after {timeout_s} s:\n"
@@ -173,7 +189,7 @@ def service_child(tmp: Path, port: int, vehicle: str, encoding: str,
     log_path = tmp / f"service-{port}.log"
     cmd = [sys.executable, "-m", "magsphere", "run", "--vehicle", vehicle,
            "--listen", endpoint(port), "--state-dir", str(tmp / "state"), "--field-strength",
-           str(F_UT), "--encoding", encoding, "--log-level", "INFO", *extra]
+           str(F_UT), "--encoding", encoding, "--log-level", "INFO", *SERVICE_ARGS, *extra]
     with open(log_path, "wb") as logf:
         proc = subprocess.Popen(cmd, cwd=REPO_ROOT, env=_env(), stdout=logf,
                                 stderr=subprocess.STDOUT)
@@ -626,9 +642,12 @@ def report_sustained(res: list[SustainedResult], encoding: str) -> None:
         rows.append([fmt(r.rate_hz), r.sent, fmt(r.send_rate), r.received,
                      fmt(ms(r.lat_ns, 50)), fmt(ms(r.lat_ns, 99)),
                      fmt(r.counters.get("service_p99_ms", float("nan"))),
+                     fmt(1e6 * r.counters.get("cpu_s", float("nan"))
+                         / (r.sent + SUSTAINED_WARM)),
                      dropped or "none", "yes" if ok else "no"])
     print(table(["target rate /s", "frames", "sent/s", "headings received", "p50 ms", "p99 ms",
-                 "in-service p99 ms", "service dropped", "sustained"], rows))
+                 "in-service p99 ms", "service CPU µs/frame", "service dropped", "sustained"],
+                rows))
     print(f"\nTarget >= {TARGET_FPS} frames/s sustained (all used and answered, nothing "
           f"dropped): {'met' if best >= TARGET_FPS else 'NOT met'} (highest rate sustained: "
           f"{fmt(best) if best else 'none'} /s)\n")
@@ -647,12 +666,18 @@ def report_fleet(fleet: list[FleetResult], fleet_encoding: str) -> None:
                      fmt(r.late_s * 1e3), fmt(r.join_ms),
                      fmt(r.counters.get("service_p50_ms", float("nan"))),
                      fmt(r.counters.get("service_p99_ms", float("nan"))),
+                     fmt(1e6 * r.counters.get("cpu_s", float("nan"))
+                         / (r.sent + FLEET_WARM * r.vehicles)),
                      r.counters.get("dropped") or "none"])
         if frac >= 0.999 and p99 < TARGET_P99_MS:
             ok = max(ok, r.vehicles)
     print(table(["vehicles", "frames sent", "sent/s", "headings received", "received fraction",
                  "p50 ms", "p99 ms", "max ms", "publisher late max ms", "join max ms",
-                 "in-service p50 ms", "in-service p99 ms", "service dropped"], rows))
+                 "in-service p50 ms", "in-service p99 ms", "service CPU µs/frame",
+                 "service dropped"], rows))
+    print("\nservice CPU: user + system time of the service process (all its threads: "
+          "Zenoh's, the processing and the estimator thread) from ready to stop, over every "
+          "frame it was sent.")
     print("\nin-service: from the service's transport callback to the heading handed to "
           "Zenoh, over the last 8192 headings (the service's own figure, status keys "
           "latency_p50_ms/latency_p99_ms); the rest of the end-to-end figure is Zenoh, "
@@ -677,6 +702,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--only", choices=("latency", "throughput", "sustained", "fleet"),
                         nargs="*",
                         default=None, help="run only these parts (default: all three)")
+    parser.add_argument("--service-config", metavar="FILE", default=None,
+                        help="a service TOML passed to every service child (A/B runs)")
     parser.add_argument("--echo-child", type=int, default=None, help=argparse.SUPPRESS)
     parser.add_argument("--publisher-child", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -685,6 +712,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.publisher_child is not None:
         return run_publisher(args.publisher_child)
     encodings = ["json", "binary"] if args.encoding == "both" else [args.encoding]
+    if args.service_config:
+        SERVICE_ARGS[:] = ["--config", str(Path(args.service_config).resolve())]
     counts = args.vehicles or ([50, 200] if args.quick else [50, 100, 200, 300])
     print("## magsphere service benchmark" + (" (--quick)" if args.quick else "") + "\n")
     print(machine_line() + "\n")

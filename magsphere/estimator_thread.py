@@ -34,6 +34,12 @@ log = logging.getLogger(__name__)
 _LOG_FIRST = 5
 _LOG_EVERY = 1000
 
+#: Samples handed to the estimator thread at once. Waking a thread costs more than
+#: an update (a context switch, a hand-over of the interpreter lock, and on a busy
+#: machine a wait for a core), so samples go over in batches: when BATCH are ready,
+#: or when the processing thread runs out of frames (``flush``).
+BATCH = 64
+
 _STOP = object()
 
 
@@ -45,6 +51,8 @@ class EstimatorThread:
             raise ValueError(f"estimator backlog must be >= 1, got {backlog!r}")
         self.backlog = backlog
         self._q: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        self._batch: list[tuple[DeferredEstimator, Any, Any]] = []  # processing thread's
+        self._handed = 0  # samples handed to the thread (processing thread writes)
         self._thread = threading.Thread(target=self._run, name="magsphere-estimator",
                                         daemon=True)
         self.behind = 0  # samples not used for estimation: the backlog was full
@@ -64,34 +72,47 @@ class EstimatorThread:
         return DeferredEstimator(est, self)
 
     def submit(self, est: DeferredEstimator, field: Any, accel: Any) -> bool:
-        """Queue one update; False (counted in ``behind``) when the backlog is full."""
-        if self._q.qsize() >= self.backlog:
+        """Queue one update (processing thread only); False, counted in ``behind``,
+        when the backlog is full."""
+        if self.pending >= self.backlog:
             self.behind += 1
             return False
-        self._q.put((est, field, accel))
+        b = self._batch
+        b.append((est, field, accel))
+        if len(b) >= BATCH:
+            self.flush()
         return True
+
+    def flush(self) -> None:
+        """Hand the samples batched so far to the thread (processing thread only)."""
+        if self._batch:
+            batch, self._batch = self._batch, []
+            self._handed += len(batch)
+            self._q.put(batch)
 
     @property
     def pending(self) -> int:
-        """Updates queued and not run yet."""
-        return self._q.qsize()
+        """Updates queued and not run yet (batched or handed over)."""
+        return self._handed + len(self._batch) - self.done
 
     def wait_idle(self, timeout_s: float = 10.0) -> bool:
         """Wait until every update queued before this call has run."""
+        self.flush()
         if not self.running:
-            return self._q.qsize() == 0
+            return self.pending == 0
         marker = threading.Event()
         self._q.put(marker)
         return marker.wait(timeout_s)
 
     def stop(self, timeout_s: float = 30.0) -> None:
         """Run the updates still queued, then stop the thread."""
+        self.flush()
         if self.running:
             self._q.put(_STOP)
             self._thread.join(timeout_s)
             if self._thread.is_alive():
                 log.error("estimator thread still busy after %.0f s (%d updates queued)",
-                          timeout_s, self._q.qsize())
+                          timeout_s, self.pending)
 
     # ----------------------------------------------------------------- worker
     def _run(self) -> None:
@@ -103,17 +124,17 @@ class EstimatorThread:
             if isinstance(item, threading.Event):
                 item.set()
                 continue
-            est, field, accel = item
-            try:
-                inner = est.inner
-                inner.update(field, accel)
-                # one reference assignment: the reader sees this pair, or the last one
-                est.latest = (inner.calibration, inner.state)
-            except Exception:  # a bug must not stop the estimation of every vehicle
-                self.errors += 1
-                if self.errors <= _LOG_FIRST or self.errors % _LOG_EVERY == 0:
-                    log.exception("estimator update failed (error %d)", self.errors)
-            self.done += 1
+            for est, field, accel in item:
+                try:
+                    inner = est.inner
+                    inner.update(field, accel)
+                    # one reference assignment: the reader sees this pair or the last one
+                    est.latest = (inner.calibration, inner.state)
+                except Exception:  # a bug must not stop the estimation of every vehicle
+                    self.errors += 1
+                    if self.errors <= _LOG_FIRST or self.errors % _LOG_EVERY == 0:
+                        log.exception("estimator update failed (error %d)", self.errors)
+                self.done += 1
 
 
 class DeferredEstimator:

@@ -515,6 +515,8 @@ class Service:
             timeout = 0.002 if self._status_round else 0.05
             if self._release_at < math.inf:
                 timeout = min(timeout, max(0.0, self._release_at - time.monotonic()))
+            if self.estimator_thread is not None and self.queue.empty():
+                self.estimator_thread.flush()  # out of frames: the estimators catch up
             try:
                 f = self.queue.get(timeout=timeout)
             except queue.Empty:

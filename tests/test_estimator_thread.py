@@ -98,9 +98,10 @@ def test_headings_do_not_wait_for_a_stalled_estimator() -> None:
     t = svc.start_estimator_thread()
     entered, release = _block_first_update(svc.vehicles["o"].estimator)
     _feed(svc, drive, 0, 1)
+    t.flush()  # (Service.run flushes whenever it runs out of frames)
     assert entered.wait(10.0)
     _feed(svc, drive, 1, 50)  # the estimator is stuck in the first update meanwhile
-    assert len(sink.outs) == 50 and t.pending == 49
+    assert len(sink.outs) == 50 and t.pending == 50  # 1 in progress + 49 waiting
     release.set()
     assert t.wait_idle(10.0)
     assert svc.vehicles["o"].estimator.n_arrived == 50
@@ -114,15 +115,42 @@ def test_full_backlog_is_counted_and_the_headings_still_go_out() -> None:
     t = svc.start_estimator_thread()
     entered, release = _block_first_update(svc.vehicles["o"].estimator)
     _feed(svc, drive, 0, 1)
+    t.flush()
     assert entered.wait(10.0)
     _feed(svc, drive, 1, 20)
     st = svc.status()
     assert len(sink.outs) == 20
-    assert st["estimator_behind"] == 14 and st["estimator_pending"] == 5
+    # the one in progress and 4 more make the backlog of 5; 15 are counted behind
+    assert st["estimator_behind"] == 15 and st["estimator_pending"] == 5
     release.set()
     assert t.wait_idle(10.0)
-    assert svc.vehicles["o"].estimator.n_arrived == 6  # 1 + 5 queued; 14 counted behind
+    assert svc.vehicles["o"].estimator.n_arrived == 5 and t.pending == 0
     svc.shutdown()
+
+
+def test_samples_go_over_in_batches() -> None:
+    """The thread is woken once per BATCH samples, not per sample."""
+    from magsphere.estimator_thread import BATCH
+
+    t = EstimatorThread(backlog=10_000)
+
+    class Count:
+        n = 0
+        calibration = state = None
+
+        def update(self, field, accel=None):
+            Count.n += 1
+
+    e = t.wrap(Count())
+    for _ in range(BATCH - 1):
+        e.update((1.0, 2.0, 3.0))
+    assert t._q.qsize() == 0 and t.pending == BATCH - 1  # nothing handed over yet
+    e.update((1.0, 2.0, 3.0))
+    assert t._q.qsize() == 1  # one batch
+    t.start()
+    e.update((1.0, 2.0, 3.0))
+    assert t.wait_idle(10.0) and Count.n == BATCH + 1
+    t.stop()
 
 
 def test_an_update_that_raises_is_counted_and_the_thread_goes_on() -> None:
@@ -142,7 +170,7 @@ def test_an_update_that_raises_is_counted_and_the_thread_goes_on() -> None:
     for _ in range(5):
         assert b.update((1.0, 2.0, 3.0))
     assert t.wait_idle(10.0)
-    assert Boom.n == 5 and t.errors == 1 and t.done == 5
+    assert Boom.n == 5 and t.errors == 1 and t.done == 5 and t.pending == 0
     t.stop()
     assert not t.running
 
