@@ -81,6 +81,7 @@ def soak(hours: float, seed: int = 0, out=sys.stdout, service: bool = False) -> 
 
     service: feed JSON frames through Service.process instead of the pipeline.
     """
+    machine = machine_line()  # at start: the code that runs (the tree may change meanwhile)
     rng = np.random.default_rng(seed)
     dist = sim.Distortion.random(rng, F_UT, scale_spread=0.2, max_angle_deg=5.0)
     fig8 = sim.figure8(3000, rng, distortion=dist, noise_rel=0.005)
@@ -180,7 +181,7 @@ def soak(hours: float, seed: int = 0, out=sys.stdout, service: bool = False) -> 
                 next_report += hour
         dt = time.perf_counter() - t0
         rss1 = rss_mb()
-    out.write(f"{machine_line()}\n\n")
+    out.write(f"started {machine}\n\n")
     out.write(f"Soak: {hours:g} simulated hours at {RATE_HZ:g} Hz ({n_total} samples) after a "
               f"3000-sample figure-8; forgetting 0.9999; bursts and spikes; through "
               f"{'Service.process (JSON frames)' if service else 'VehiclePipeline'}.\n\n")
