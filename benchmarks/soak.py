@@ -34,7 +34,7 @@ import numpy as np  # noqa: E402
 from benchmarks._common import machine_line, table  # noqa: E402
 from magsphere import simulation as sim  # noqa: E402
 from magsphere.service import Frame, Service  # noqa: E402
-from magsphere.service_config import ServiceConfig, ServiceSection  # noqa: E402
+from magsphere.service_config import ChecksSection, ServiceConfig, ServiceSection  # noqa: E402
 from magsphere.vehicle import VehiclePipeline, VehicleSettings  # noqa: E402
 from online.config import EstimatorConfig  # noqa: E402
 from online.types import AccelSample, MagSample  # noqa: E402
@@ -44,6 +44,9 @@ RATE_HZ = 50.0
 F_UT = 50.0
 #: A published heading this far (deg) from the truth counts as wrong.
 WRONG_DEG = 5.0
+#: --no-checks: every sample check that can be turned off is off ([checks]).
+CHECKS_OFF = ChecksSection(stuck_s=0.0, max_norm_ratio=1e100, clock_reset_s=1e9,
+                           field_tolerance=0.0)
 
 
 class _Outs:
@@ -76,7 +79,8 @@ def rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def soak(hours: float, seed: int = 0, out=sys.stdout, service: bool = False) -> dict:
+def soak(hours: float, seed: int = 0, out=sys.stdout, service: bool = False,
+         checks: ChecksSection | None = None) -> dict:
     """Run the soak; returns the figures (also printed as a table).
 
     service: feed JSON frames through Service.process instead of the pipeline.
@@ -93,13 +97,13 @@ def soak(hours: float, seed: int = 0, out=sys.stdout, service: bool = False) -> 
         settings = VehicleSettings(
             vehicle="soak", state_dir=state, field_strength=F_UT, units="uT",
             convention="symmetric", estimator=cfg, gyro=None, declination_deg=None,
-            pair_max_gap_s=0.2)
+            pair_max_gap_s=0.2, checks=checks or ChecksSection())
         sink = _Outs()
         if service:
             svc = Service(ServiceConfig(
                 service=ServiceSection(vehicle="soak", state_dir=state, field_strength=F_UT,
                                        units="uT", reorder_window_s=0.0),
-                estimator=cfg), sinks=[sink])
+                estimator=cfg, checks=checks or ChecksSection()), sinks=[sink])
             p = svc.vehicle("soak")
         else:
             svc = None
@@ -184,7 +188,8 @@ def soak(hours: float, seed: int = 0, out=sys.stdout, service: bool = False) -> 
     out.write(f"started {machine}\n\n")
     out.write(f"Soak: {hours:g} simulated hours at {RATE_HZ:g} Hz ({n_total} samples) after a "
               f"3000-sample figure-8; forgetting 0.9999; bursts and spikes; through "
-              f"{'Service.process (JSON frames)' if service else 'VehiclePipeline'}.\n\n")
+              f"{'Service.process (JSON frames)' if service else 'VehiclePipeline'}"
+              f"{'; sample checks off' if checks is CHECKS_OFF else ''}.\n\n")
     out.write(table(["hours", "RSS MB", "heading err of cal deg (figure-8 truth)",
                      "acceptances", "outliers", "disturbed"], rows) + "\n\n")
     figures = {
@@ -219,8 +224,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--service", action="store_true",
                     help="JSON frames through Service.process (default: VehiclePipeline)")
+    ap.add_argument("--no-checks", action="store_true",
+                    help="the sample checks that can be turned off, off ([checks])")
     a = ap.parse_args(argv)
-    soak(0.1 if a.quick else a.hours, a.seed, service=a.service)
+    soak(0.1 if a.quick else a.hours, a.seed, service=a.service,
+         checks=CHECKS_OFF if a.no_checks else None)
     return 0
 
 
