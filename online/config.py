@@ -47,9 +47,11 @@ class EstimatorConfig:
     #: shift is larger than ``drift_min_offset`` (fraction of F) and
     #: ``drift_misfit_factor`` times the model misfit, beyond ``drift_sigmas``
     #: standard errors, on samples covering at least ``drift_min_coverage`` of the
-    #: 80 coarse direction cells, at ``drift_confirmations`` checks at least
-    #: ``recent_samples`` apart pointing the same way (cosine >=
-    #: ``drift_min_agreement``) with none in between seeing no drift. The fit then
+    #: 80 coarse direction cells, at ``drift_confirmations`` checks in a row (at
+    #: least ``recent_samples`` apart) pointing the same way (cosine >=
+    #: ``drift_min_agreement``). Checks run with the candidate fits (every
+    #: ``evaluate_growth`` of the sample count) and at least every
+    #: ``drift_check_every`` samples. The fit then
     #: forgets with a memory of ``drift_memory_samples`` samples (what is known so
     #: far is rescaled to one memory, the prior re-anchored at each acceptance)
     #: until no drift was seen for ``drift_quiet_memories`` memories, when the
@@ -65,6 +67,10 @@ class EstimatorConfig:
     drift_misfit_factor: float = 3.0
     drift_min_agreement: float = 0.8
     drift_confirmations: int = 3
+    #: 30 000 samples: 10 min at 50 Hz. A check costs about as much as folding
+    #: 500-1000 samples, so checking at every change check (3000 samples) slowed
+    #: update_many by a third.
+    drift_check_every: int = 30000
     drift_quiet_memories: float = 5.0
     #: Evaluate a candidate fit every this many samples while none is in force ...
     evaluate_every: int = 100
@@ -183,7 +189,7 @@ class EstimatorConfig:
         _check(self.prior_memory_fraction >= 0, "prior_memory_fraction", ">= 0", self)
         for name in (
             "evaluate_every", "evaluate_every_accepted", "block_size", "min_samples",
-            "recent_samples", "change_window", "drift_confirmations",
+            "recent_samples", "change_window", "drift_confirmations", "drift_check_every",
         ):
             v = getattr(self, name)
             _check(isinstance(v, int) and v >= 1, name, "an integer >= 1", self)

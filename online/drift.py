@@ -56,24 +56,29 @@ class OffsetShift:
         return float(np.linalg.norm(self.shift))
 
 
-def offset_shift(raw: np.ndarray, offset: np.ndarray, w_unit: np.ndarray) -> OffsetShift | None:
+def offset_shift(raw: np.ndarray, offset: np.ndarray, w_unit: np.ndarray,
+                 cells: np.ndarray | None = None) -> OffsetShift | None:
     """Regress the magnitude residuals of ``raw`` (N, 3) under the calibration
     ``corrected = w_unit @ (raw - offset)`` (|corrected| = 1 expected) on the corrected
-    direction and a constant. None with too few samples or a singular regression."""
-    if raw.shape[0] < MIN_SAMPLES:
+    direction and a constant. ``cells``: the samples' coarse direction cells, when
+    the caller has them. None with too few samples or a singular regression."""
+    n = raw.shape[0]
+    if n < MIN_SAMPLES:
         return None
     c = (raw - offset) @ w_unit.T
-    m = np.linalg.norm(c, axis=1)
+    m = np.sqrt(np.einsum("ij,ij->i", c, c))
     if not np.all(m > 0):
         return None
-    x = np.column_stack([c / m[:, None], np.ones(raw.shape[0])])
+    x = np.empty((n, 4))
+    np.divide(c, m[:, None], out=x[:, :3])
+    x[:, 3] = 1.0
     r = m - 1.0
-    xtx = x.T @ x
     try:
-        beta = np.linalg.solve(xtx, x.T @ r)
-        cov_unit = np.linalg.inv(xtx)[:3, :3]
+        xtx_inv = np.linalg.inv(x.T @ x)
     except np.linalg.LinAlgError:
         return None
+    beta = xtx_inv @ (x.T @ r)
+    cov_unit = xtx_inv[:3, :3]
     res = r - x @ beta
     s2 = float(res @ res) / max(raw.shape[0] - 4, 1)
     # sample noise from successive samples (a smooth misfit hardly changes between
@@ -85,9 +90,10 @@ def offset_shift(raw: np.ndarray, offset: np.ndarray, w_unit: np.ndarray) -> Off
         chi2 = float(shift @ np.linalg.solve(s2 * cov_unit, shift)) if s2 > 0 else math.inf
     except np.linalg.LinAlgError:
         return None
-    cells = np.unique(cell_index(c, COARSE_BANDS, COARSE_SECTORS)).size
-    return OffsetShift(shift, math.sqrt(max(chi2, 0.0)), int(raw.shape[0]), cells / N_COARSE,
-                       misfit)
+    if cells is None:
+        cells = cell_index(c, COARSE_BANDS, COARSE_SECTORS)
+    covered = int(np.count_nonzero(np.bincount(cells, minlength=N_COARSE)))
+    return OffsetShift(shift, math.sqrt(max(chi2, 0.0)), n, covered / N_COARSE, misfit)
 
 
 def is_drift(shift: OffsetShift | None, min_offset: float, min_sigmas: float,

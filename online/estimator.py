@@ -45,7 +45,7 @@ import numpy as np
 
 from . import accel_moments, drift, plane, quadric
 from .config import EstimatorConfig
-from .coverage import COARSE_BANDS, COARSE_SECTORS, CoverageMap, cell_index
+from .coverage import COARSE_BANDS, COARSE_SECTORS, N_COARSE, CoverageMap, cell_index
 from .extraction import calibration_from_ellipsoid, symmetric_sqrt
 from .types import (
     Calibration,
@@ -220,6 +220,9 @@ class OnlineCalibrator:
         self.last_drift_shift: drift.OffsetShift | None = None
         self.n_drift_switches = 0
         self._drift_checked_at = -(1 << 62)  # sample position of the latest check
+        # Z at the latest check (its position): Z - lambda^k snapshot is the exact
+        # information of the samples since, for the cheap pre-test of the drift check
+        self._drift_snap: tuple[np.ndarray, int] | None = None
         # state
         self.state = EstimatorState.COLLECTING
         self.reason = Reason.TOO_FEW_SAMPLES
@@ -383,7 +386,8 @@ class OnlineCalibrator:
         weight = total / _PRIOR_DIRECTIONS
         return weight * (p.T @ p)
 
-    def _fit_information(self, z: np.ndarray, model: FitModel) -> np.ndarray:
+    def _fit_information(self, z: np.ndarray, model: FitModel,
+                         theta: np.ndarray | None = None) -> np.ndarray:
         """The information the coefficients are solved from: ``z`` (the total) with
         the noise bias removed (``noise_bias_rounds``), for the full ellipsoid only.
 
@@ -392,7 +396,7 @@ class OnlineCalibrator:
         by degrees on 2 of 10 seeds."""
         if model is not FitModel.ELLIPSOID:
             return z
-        zc, _ = quadric.debiased(z, self._z, self.config.noise_bias_rounds)
+        zc, _ = quadric.debiased(z, self._z, self.config.noise_bias_rounds, theta)
         return zc
 
     def _total_information(self) -> np.ndarray:
@@ -622,6 +626,7 @@ class OnlineCalibrator:
         u = (inl - self._x0) / self._scale
         p = quadric.design(u)
         self._z = p.T @ p
+        self._drift_snap = None
         self._moments = np.zeros_like(self._moments)
         self._coverage = CoverageMap(e.center)
         self._coverage.add(inl)
@@ -681,6 +686,7 @@ class OnlineCalibrator:
         self._n_fit -= k
         self.n_outliers += k
         self.n_purged += k
+        self._drift_snap = None
         return k
 
     def _purge_flags(self, raw: np.ndarray) -> np.ndarray:
@@ -723,14 +729,17 @@ class OnlineCalibrator:
         if self._gate_ref is not None and self._bad_ema > cfg.change_outlier_fraction:
             self._gate_ref = None  # the cold-start gate disagrees with the data: drop it
             self._bad_ema = 0.0
-        drift_note = self._check_drift()
+        n_eff = self._n_fit if self._lam >= 1.0 else min(self._n_fit, 1.0 / (1.0 - self._lam))
+        grew = self._n_fit - self._n_fit_at_fit >= cfg.evaluate_growth * n_eff
+        # drift checks go with the candidate fits (evaluate_growth), and at least
+        # every drift_check_every samples: cheap on long static runs
+        drift_note = self._check_drift(cfg.recent_samples if grew else cfg.drift_check_every)
         if drift_note:
             self._next_eval = self.n_arrived + cfg.evaluate_every
             self._last_decision = None  # the memory changed: fit again now
-        if self.calibration is not None and self._last_decision is not None and not force:
-            n_eff = self._n_fit if self._lam >= 1.0 else min(self._n_fit, 1.0 / (1.0 - self._lam))
-            if self._n_fit - self._n_fit_at_fit < cfg.evaluate_growth * n_eff:
-                return self._last_decision
+        if (self.calibration is not None and self._last_decision is not None and not force
+                and not grew):
+            return self._last_decision
         self._n_fit_at_fit = self._n_fit
         cand, candidate = self._best_candidate()
         if candidate is not None and self.calibration is not None:
@@ -767,8 +776,9 @@ class OnlineCalibrator:
             return None
         return m
 
-    def _check_drift(self) -> str:
-        """One step of the drift state machine (online.drift); the reason of a switch."""
+    def _check_drift(self, gap: int) -> str:
+        """One step of the drift state machine (online.drift), if the latest check is
+        ``gap`` samples old; the reason of a switch (empty: none)."""
         cfg = self.config
         memory = self._drift_memory()
         cal = self.calibration
@@ -776,17 +786,32 @@ class OnlineCalibrator:
                 or cal.model is not FitModel.ELLIPSOID):
             self._drift = replace(self._drift, hits=0, last_hit=None)
             return ""
-        if self.n_decided - self._drift_checked_at < cfg.recent_samples:
-            return ""  # once per set of recent samples: a check sooner sees the same ones
+        if self.n_decided - self._drift_checked_at < max(gap, cfg.recent_samples):
+            return ""  # never the same recent samples twice
         self._drift_checked_at = self.n_decided
         self._flush()
+        self._decay_to(self.n_decided)
+        quiet = self._drift.mode is drift.DriftMode.STATIC and self._drift.hits == 0
+        moved = self._moved_since_snapshot(cal)
+        self._drift_snap = (self._z.copy(), self.n_decided)
+        if quiet and moved is not None and moved <= cfg.drift_min_offset:
+            # pre-test: the samples since the latest check, fitted with the shape of
+            # the calibration in force, put the centre within drift_min_offset of it:
+            # no drift to see (the full check below costs 5x more)
+            self.last_drift_shift = None
+            return ""
         recent = self._recent_samples()
+        cells = cell_index(recent - cal.offset, COARSE_BANDS, COARSE_SECTORS)
         if self._gate_cells is not None:
             # only where the calibration was fitted: elsewhere it is an extrapolation
             # and the recent samples disagree with it without any drift
-            recent = recent[self._gate_cells[cell_index(recent - cal.offset, COARSE_BANDS,
-                                                        COARSE_SECTORS)]]
-        shift = drift.offset_shift(recent, cal.offset, cal.matrix / cal.field_strength)
+            fitted = self._gate_cells[cells]
+            recent, cells = recent[fitted], cells[fitted]
+        covered = np.count_nonzero(np.bincount(cells, minlength=N_COARSE)) / N_COARSE
+        if covered < cfg.drift_min_coverage:
+            shift = None  # too few directions to tell drift (level driving): no regression
+        else:
+            shift = drift.offset_shift(recent, cal.offset, cal.matrix / cal.field_strength, cells)
         self.last_drift_shift = shift
         seen = drift.is_drift(shift, cfg.drift_min_offset, cfg.drift_sigmas,
                               cfg.drift_min_coverage, cfg.drift_misfit_factor)
@@ -802,6 +827,26 @@ class OnlineCalibrator:
             self._set_memory(step.mode, memory)
         return step.reason
 
+    def _moved_since_snapshot(self, cal: Calibration) -> float | None:
+        """|centre shift| / mean radius of the samples since the latest drift check,
+        fitted with the shape of ``cal``; None when it cannot be told."""
+        if self._drift_snap is None:
+            return None
+        snap, pos = self._drift_snap
+        z_win = self._z - self._lam ** (self.n_decided - pos) * snap
+        theta = quadric.ellipsoid_to_theta(cal.ellipsoid, self._x0, self._scale)
+        fixed = theta.copy()
+        fixed[5:] = 0.0  # offset-only fit with the calibration's shape
+        try:
+            t_win, _, _ = quadric.solve(z_win, FitModel.SPHERE, fixed=fixed)
+        except np.linalg.LinAlgError:
+            return None
+        e_win, _ = quadric.ellipsoid_from_theta(t_win, self._x0, self._scale)
+        if e_win is None:
+            return None
+        w = cal.matrix / cal.field_strength  # unit field: the shift in units of F
+        return float(np.linalg.norm(w @ (e_win.center - cal.ellipsoid.center)))
+
     @property
     def drift_mode(self) -> drift.DriftMode:
         """The memory mode: the configured one (static) or drift tracking."""
@@ -810,6 +855,7 @@ class OnlineCalibrator:
     def _set_memory(self, mode: drift.DriftMode, memory: float) -> None:
         """Switch the forgetting between the configured one and the drift memory."""
         self._decay_to(self.n_decided)
+        self._drift_snap = None
         self.n_drift_switches += 1
         if mode is drift.DriftMode.TRACKING:
             # what is known so far counts as one memory: the old offset fades now
@@ -854,6 +900,7 @@ class OnlineCalibrator:
         if self.drift_mode is drift.DriftMode.TRACKING:
             self._lam = self.config.forgetting_factor
         self._drift = drift.DriftStep(drift.DriftMode.STATIC, 0, self.n_decided)
+        self._drift_snap = None
         self._z = np.zeros_like(self._z)
         self._moments = np.zeros_like(self._moments)
         self._z_prior = None
@@ -914,15 +961,16 @@ class OnlineCalibrator:
                     "offset is not observable)",
                 )
         try:
-            _, zff, _ = quadric.solve(z, model)  # the information: condition, uncertainty
+            # zff, the information: condition and uncertainty
+            theta, zff, _ = quadric.solve(z, model)
         except np.linalg.LinAlgError:
             return _Candidate(self._n_fit, model, coverage, condition=math.inf)
-        zc = self._fit_information(z, model)
-        try:
-            theta, _, _ = quadric.solve(zc, model)  # the coefficients: noise bias removed
-        except np.linalg.LinAlgError:
-            zc = z
-            theta, _, _ = quadric.solve(z, model)
+        zc = self._fit_information(z, model, theta)
+        if zc is not z:
+            try:
+                theta, _, _ = quadric.solve(zc, model)  # the coefficients: noise bias removed
+            except np.linalg.LinAlgError:
+                zc = z
         e, why = quadric.ellipsoid_from_theta(theta, self._x0, self._scale)
         if e is None:
             return _Candidate(self._n_fit, model, coverage, not_ellipsoid=why)
@@ -1015,6 +1063,9 @@ class OnlineCalibrator:
         self._moments = pm @ self._moments @ pm.T
         if self._z_prior is not None:
             self._z_prior = quadric.transform_information(self._z_prior, lmat)
+        if self._drift_snap is not None:
+            self._drift_snap = (quadric.transform_information(self._drift_snap[0], lmat),
+                                self._drift_snap[1])
         self._x0, self._scale = x0_new.copy(), float(s_new)
         self._coverage.recenter(self._x0)
 

@@ -112,7 +112,8 @@ def noise_information(z: np.ndarray) -> np.ndarray:
     return _NOISE_MAP @ z[:, 8]
 
 
-def debiased(z: np.ndarray, z_data: np.ndarray, rounds: int) -> tuple[np.ndarray, float]:
+def debiased(z: np.ndarray, z_data: np.ndarray, rounds: int,
+             theta: np.ndarray | None = None) -> tuple[np.ndarray, float]:
     """Z with the noise bias removed (hyper-accurate least squares), and sigma^2.
 
     The algebraic fit of noisy samples is biased at O(sigma^2): the noise adds
@@ -122,18 +123,20 @@ def debiased(z: np.ndarray, z_data: np.ndarray, rounds: int) -> tuple[np.ndarray
     the ellipsoid fit's own residual, sigma^2 = v^T Z_data v / v^T N v (the
     noise-induced cost), ``rounds`` times, each on the corrected fit. ``z`` is the
     information to correct (prior included), ``z_data`` the samples' part (the
-    prior's ideal samples carry no noise). Returns (z, 0.0) unchanged when the
+    prior's ideal samples carry no noise); ``theta``, when given, is the ellipsoid
+    solution of ``z`` (saves the first solve). Returns (z, 0.0) unchanged when the
     correction cannot be made (singular, no positive estimate).
     """
     if rounds <= 0:
         return z, 0.0
     nz = noise_information(z_data)
     zc, sigma2 = z, 0.0
-    for _ in range(rounds):
-        try:
-            theta, _, _ = solve(zc, FitModel.ELLIPSOID)
-        except np.linalg.LinAlgError:
-            return z, 0.0
+    for i in range(rounds):
+        if i > 0 or theta is None:
+            try:
+                theta, _, _ = solve(zc, FitModel.ELLIPSOID)
+            except np.linalg.LinAlgError:
+                return z, 0.0
         v = np.append(theta, 1.0)
         den = float(v @ nz @ v)
         s2 = float(v @ z_data @ v) / den if den > 0 else 0.0

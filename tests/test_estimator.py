@@ -534,10 +534,10 @@ def test_static_recordings_never_switch_to_drift_tracking():
 def test_drift_tracking_ends_when_the_drift_stops():
     from online.drift import DriftMode
 
-    drifting = _drifting_tumble(6, 6000)
+    drifting = _drifting_tumble(6, 12000)
     rng = np.random.default_rng(60)
     end = drifting.distortion.offset + drifting.offset_drift[-1]
-    still = sim.tumble(10000, rng, distortion=replace(drifting.distortion, offset=end),
+    still = sim.tumble(16000, rng, distortion=replace(drifting.distortion, offset=end),
                        noise_rel=0.005, rate_hz=10.0)
     rec = sim.concat(drifting, still, allow_distortion_change=True)
     est = OnlineCalibrator(field_strength=F_UT)
