@@ -300,3 +300,29 @@ def test_peer_without_the_right_credentials_is_refused(tmp_path, who) -> None:
             assert front.link.connections()["connected"] == 1
         finally:
             good.close()
+
+
+def test_viewer_reads_headings_but_its_raw_frames_are_denied(tmp_path) -> None:
+    """The access control of configs/zenoh-auth.json5: the user "viewer" is admitted
+    and receives the headings, but its puts on vehicle/*/mag/raw are denied; the
+    user "sensor" may publish them."""
+    port = 17613
+    service_cfg, sensor_cfg = _auth_files(tmp_path)
+    viewer_cfg = _sensor_config(tmp_path, "viewer", "viewer", "change-me-viewer")
+    drive = simulate.make_drive("level", 100, 2)
+    with _service(port, service_cfg) as (svc, front):
+        viewer = Sensor(port, viewer_cfg)
+        sensor = Sensor(port, sensor_cfg)
+        try:
+            assert viewer.link.wait_for_peers(1, 5.0)  # admitted
+            assert sensor.raw.wait_matching(10.0)
+            viewer.send(drive, range(0, 50))  # denied at the service
+            sensor.send(drive, range(50, 100))
+            assert _wait(lambda: len(viewer.heading_seqs()) >= 50, 30.0)
+            time.sleep(0.3)
+            assert viewer.heading_seqs() == list(range(50, 100))  # the sensor's only
+            assert sensor.heading_seqs() == list(range(50, 100))
+            assert svc.status()["received"] == 2 * 50  # raw + accel of the sensor
+        finally:
+            viewer.close()
+            sensor.close()
