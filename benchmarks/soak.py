@@ -45,7 +45,7 @@ F_UT = 50.0
 #: A published heading this far (deg) from the truth counts as wrong.
 WRONG_DEG = 5.0
 #: --no-checks: every sample check that can be turned off is off ([checks]).
-CHECKS_OFF = ChecksSection(stuck_s=0.0, max_norm_ratio=1e100, clock_reset_s=1e9,
+CHECKS_OFF = ChecksSection(stuck_s=0.0, max_norm_ratio=1e100, clock_reset_s=1e-9,
                            field_tolerance=0.0)
 
 

@@ -427,7 +427,7 @@ def _faulty(name: str, sensor_id: int = 7):
     return pairs, checks
 
 
-OFF = ChecksSection(stuck_s=0.0, max_norm_ratio=1e100, clock_reset_s=1e9, field_tolerance=0.0)
+OFF = ChecksSection(stuck_s=0.0, max_norm_ratio=1e100, clock_reset_s=1e-9, field_tolerance=0.0)
 
 
 def _table() -> None:
