@@ -109,8 +109,11 @@ def level_payloads(n: int, encoding: str) -> tuple[list[bytes], list[bytes]]:
 def heading_seq(payload: bytes) -> int:
     """seq of a heading payload (binary: fixed offset; JSON: parsed)."""
     if payload[:2] == wire.MAGIC:
+        if payload[3] != wire.KIND_HEADING:  # a raw frame echoed by the baseline child
+            return raw_seq(payload)
         return _HEADING_SEQ.unpack_from(payload, 12)[0]
-    return wire.heading_from_json(payload).seq
+    obj = json.loads(payload)
+    return int(obj["seq"])
 
 
 def raw_seq(payload: bytes) -> int:
@@ -480,6 +483,7 @@ def bench_sustained(tmp: Path, quick: bool, encoding: str, port0: int,
 # ------------------------------------------------------------------ (c) fleet
 @dataclass
 class FleetResult:
+    path: str  # "magsphere run" or "bare zenoh echo"
     vehicles: int
     sent: int
     received: int
@@ -555,18 +559,22 @@ def bench_fleet(tmp: Path, quick: bool, encoding: str, port0: int,
     duration = 1.5 if quick else 3.0
     warm, per_vehicle = FLEET_WARM, int(50 * duration)
     out = []
-    for k, n_veh in enumerate(counts):
+    runs = [(n, path) for n in counts for path in ("bare zenoh echo", "magsphere run")]
+    for k, (n_veh, path) in enumerate(runs):
         port = port0 + k
-        spec_file = tmp / f"fleet-{n_veh}.json"
-        result = tmp / f"fleet-{n_veh}.npz"
+        spec_file = tmp / f"fleet-{k}.json"
+        result = tmp / f"fleet-{k}.npz"
         spec_file.write_text(json.dumps({"port": port, "vehicles": n_veh, "warm": warm,
                                          "per_vehicle": per_vehicle, "encoding": encoding,
                                          "out": str(result)}))
         headings: list[tuple[int, str, bytes]] = []
-        with service_child(tmp, port, "*", encoding) as svc:
+        child = (echo_child(tmp, port) if path.startswith("bare")
+                 else service_child(tmp, port, "*", encoding))
+        with child as svc:
             with client(port, encoding) as c:
                 subscribe_headings(c.link, headings)
-                c.link.get_replies("vehicle/veh-0000/mag/calibration", 2.0)  # round trip
+                if not path.startswith("bare"):
+                    c.link.get_replies("vehicle/veh-0000/mag/calibration", 2.0)  # round trip
                 run_publisher_child(spec_file, 60 + 3 * duration, "fleet")
                 c.headings = headings
                 wait_quiet(c, (warm + per_vehicle) * n_veh)
@@ -581,7 +589,7 @@ def bench_fleet(tmp: Path, quick: bool, encoding: str, port0: int,
                 join.append(t_rx - sent_warm[i * n_veh + j])
             elif i - warm < per_vehicle:
                 lat.append(t_rx - sent[(i - warm) * n_veh + j])
-        out.append(FleetResult(n_veh, len(sent), len(lat), np.array(lat, dtype=np.int64),
+        out.append(FleetResult(path, n_veh, len(sent), len(lat), np.array(lat, dtype=np.int64),
                                float(data["late"]), float(data["rate"]),
                                max(join, default=float("nan")) / 1e6, svc.final_counters()))
     return out
@@ -660,7 +668,7 @@ def report_fleet(fleet: list[FleetResult], fleet_encoding: str) -> None:
     for r in fleet:
         frac = r.received / r.sent if r.sent else float("nan")
         p99 = ms(r.lat_ns, 99)
-        rows.append([r.vehicles, r.sent, fmt(r.send_rate), r.received, f"{frac:.4f}",
+        rows.append([r.path, r.vehicles, r.sent, fmt(r.send_rate), r.received, f"{frac:.4f}",
                      fmt(ms(r.lat_ns, 50)), fmt(p99),
                      fmt(float(r.lat_ns.max()) / 1e6 if len(r.lat_ns) else float("nan")),
                      fmt(r.late_s * 1e3), fmt(r.join_ms),
@@ -668,13 +676,17 @@ def report_fleet(fleet: list[FleetResult], fleet_encoding: str) -> None:
                      fmt(r.counters.get("service_p99_ms", float("nan"))),
                      fmt(1e6 * r.counters.get("cpu_s", float("nan"))
                          / (r.sent + FLEET_WARM * r.vehicles)),
-                     r.counters.get("dropped") or "none"])
-        if frac >= 0.999 and p99 < TARGET_P99_MS:
+                     r.counters.get("dropped") or ("-" if r.path.startswith("bare")
+                                                   else "none")])
+        if r.path.startswith("magsphere") and frac >= 0.999 and p99 < TARGET_P99_MS:
             ok = max(ok, r.vehicles)
-    print(table(["vehicles", "frames sent", "sent/s", "headings received", "received fraction",
-                 "p50 ms", "p99 ms", "max ms", "publisher late max ms", "join max ms",
-                 "in-service p50 ms", "in-service p99 ms", "service CPU µs/frame",
-                 "service dropped"], rows))
+    print(table(["path", "vehicles", "frames sent", "sent/s", "headings received",
+                 "received fraction", "p50 ms", "p99 ms", "max ms", "publisher late max ms",
+                 "join max ms", "in-service p50 ms", "in-service p99 ms",
+                 "service CPU µs/frame", "service dropped"], rows))
+    print("\nbare zenoh echo (baseline, same run): a child that republishes every raw "
+          "payload unchanged on the vehicle's heading key through one publisher per vehicle "
+          "(`--echo-child`): the floor Zenoh and Python set on this machine.")
     print("\nservice CPU: user + system time of the service process (all its threads: "
           "Zenoh's, the processing and the estimator thread) from ready to stop, over every "
           "frame it was sent.")
