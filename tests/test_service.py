@@ -748,7 +748,12 @@ def test_fleet_one_estimator_per_vehicle(tmp_path) -> None:
     vehicles = {"fleet-a": 11, "fleet-b": 12, "fleet-c": 13}
     samples = 3000
     drives = {v: simulate.make_drive("figure8+level", samples, s) for v, s in vehicles.items()}
-    cfg = write_toml(tmp_path / "service.toml", "[service]\nqueue_size = 100000\n")
+    # The 18 000 frames go out in one burst, faster than the estimators take them:
+    # with the estimator thread the headings would be answered ahead of the fit (by
+    # design), and the last ones could carry an older state. This test is about the
+    # fleet, so the estimators run inline (test_estimator_thread.py covers the thread).
+    cfg = write_toml(tmp_path / "service.toml",
+                     "[service]\nqueue_size = 100000\nestimator_thread = false\n")
     heads, cals = Collector(), Collector()
     with service(tmp_path, port, "--vehicle", "*", "--state-dir", str(tmp_path / "state"),
                  "--field-strength", "50", "--config", str(cfg)):
