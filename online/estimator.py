@@ -910,6 +910,10 @@ class OnlineCalibrator:
         self._bad_ema = 0.0
         self._gating = False
         self._n_fit = 0
+        self._n_fit_at_fit = 0
+        # evaluate at the cold-start cadence again: the calibration in force is known
+        # to be off, so its replacement must not wait for the accepted-state cadence
+        self._next_eval = self.n_arrived + self.config.evaluate_every
         d = Decision(
             EstimatorState.ACCEPTED, Reason.FIELD_CHANGED,
             f"{100 * frac:.0f} % of recent samples disagree with the calibration in force: "

@@ -585,3 +585,64 @@ def test_offset_shift_regression_recovers_a_known_shift():
     cap = offset_shift(raw[d[:, 2] > 0.5], offset, w)
     assert cap is not None and cap.coverage < 0.3
     assert not is_drift(cap, 0.001, 6.0, 0.3, 3.0)
+
+
+# ---------------------------------------------------------- disturbance and change
+def test_slow_ramp_of_external_field_does_not_move_the_calibration():
+    """A parked car: a world-fixed field growing to 20 % of F over 60 s, staying 60 s,
+    then gone. The accepted calibration moves the heading by < 0.5 deg."""
+    rng = np.random.default_rng(33)
+    dist = sim.Distortion.random(rng, F_UT)
+    rec = sim.tumble(12_000, rng, distortion=dist, noise_rel=0.005)  # 240 s at 50 Hz
+    ramped = rec
+    for k in range(20):  # the ramp, 3 s steps from 1 % to 20 % of F
+        ramped = sim.add_burst(ramped, start_s=60.0 + 3.0 * k, duration_s=3.0,
+                               rel=0.01 * (k + 1), direction_world=[0.3, 1.0, 0.2])
+    ramped = sim.add_burst(ramped, start_s=120.0, duration_s=60.0, rel=0.2,
+                           direction_world=[0.3, 1.0, 0.2])  # parked alongside
+    est = OnlineCalibrator(field_strength=F_UT)
+    est.update_many(ramped.raw[:2990], ramped.accel[:2990])
+    before = est.calibration
+    assert before is not None and before.model is FitModel.ELLIPSOID
+    in_force = [before]
+    for i in range(2990, len(ramped), 250):
+        est.update_many(ramped.raw[i:i + 250], ramped.accel[i:i + 250])
+        if est.calibration is not in_force[-1]:
+            in_force.append(est.calibration)
+    est.finish()
+    in_force.append(est.calibration)
+    worst = max(_heading_delta_deg(before, cal, rec) for cal in in_force)
+    assert worst < 0.5, worst
+
+
+def test_real_change_is_reported_reaccepted_within_bound_and_never_worse():
+    """A new payload shifts the offset by 20 % of F: the estimator says so (field
+    changed), accepts a new calibration within 1500 samples of the change, and no
+    calibration put in force meanwhile is worse on the new truth than the old one."""
+    rng = np.random.default_rng(72)
+    dist = sim.Distortion.random(rng, F_UT)
+    first = sim.tumble(3000, rng, distortion=dist, noise_rel=0.005)
+    shifted = sim.Distortion(dist.k, dist.offset + 0.2 * F_UT * np.array([0.0, 1.0, 0.0]))
+    second = sim.tumble(6000, rng, distortion=shifted, noise_rel=0.005)
+    est = OnlineCalibrator(field_strength=F_UT)
+    est.update_many(first.raw)
+    old = est.calibration
+    assert old is not None
+
+    def err(cal) -> float:
+        return sim.heading_error_deg(cal.offset, cal.matrix, second).rms_deg
+
+    old_err = err(old)
+    assert old_err > 2.0  # the change matters
+    reasons, reaccepted_at, in_force = set(), None, []
+    for i in range(0, len(second), 100):
+        est.update_many(second.raw[i:i + 100])
+        reasons.add(est.status.reason)
+        cal = est.calibration
+        if cal is not old and (not in_force or cal is not in_force[-1]):
+            in_force.append(cal)
+            if reaccepted_at is None and err(cal) < 0.5:
+                reaccepted_at = i + 100
+    assert est.n_changes >= 1 and Reason.FIELD_CHANGED in reasons, reasons
+    assert reaccepted_at is not None and reaccepted_at <= 1500, reaccepted_at
+    assert all(err(cal) <= old_err for cal in in_force), [err(c) for c in in_force]
