@@ -21,13 +21,15 @@ N_COARSE = COARSE_BANDS * COARSE_SECTORS
 def cell_index(directions: np.ndarray, bands: int, sectors: int) -> np.ndarray:
     """Equal-area cell index of each direction (N, 3); zero vectors go to cell 0."""
     d = np.asarray(directions, dtype=float).reshape(-1, 3)
-    norm = np.linalg.norm(d, axis=1)
-    norm[norm == 0] = 1.0
-    z = np.clip(d[:, 2] / norm, -1.0, 1.0)
-    band = np.minimum(((z + 1.0) * 0.5 * bands).astype(int), bands - 1)
-    lon = np.arctan2(d[:, 1], d[:, 0])
-    sector = np.minimum(((lon + np.pi) / (2 * np.pi) * sectors).astype(int), sectors - 1)
-    return band * sectors + sector
+    norm = np.sqrt(np.einsum("ij,ij->i", d, d))  # (on the per-block path: in place, no
+    norm[norm == 0] = 1.0                          # temporaries beyond these few)
+    band = ((d[:, 2] / norm + 1.0) * (0.5 * bands)).astype(np.intp)
+    np.clip(band, 0, bands - 1, out=band)  # |z| may exceed 1 by rounding
+    sector = ((np.arctan2(d[:, 1], d[:, 0]) + np.pi) * (sectors / (2 * np.pi))).astype(np.intp)
+    np.minimum(sector, sectors - 1, out=sector)
+    band *= sectors
+    band += sector
+    return band
 
 
 class CoverageMap:

@@ -646,3 +646,20 @@ def test_real_change_is_reported_reaccepted_within_bound_and_never_worse():
     assert est.n_changes >= 1 and Reason.FIELD_CHANGED in reasons, reasons
     assert reaccepted_at is not None and reaccepted_at <= 1500, reaccepted_at
     assert all(err(cal) <= old_err for cal in in_force), [err(c) for c in in_force]
+
+
+def test_coverage_cell_index_matches_its_definition():
+    """Equal-area cells: band from z = cos(colatitude), sector from the longitude."""
+    from online.coverage import cell_index
+
+    rng = np.random.default_rng(8)
+    d = np.vstack([rng.normal(size=(5000, 3)) * 40.0, np.eye(3), -np.eye(3),
+                   [[0.0, 0.0, 0.0], [-1.0, -0.0, 0.0], [-1.0, 1e-18, 0.0]]])
+    norm = np.linalg.norm(d, axis=1)
+    norm[norm == 0] = 1.0
+    z = np.clip(d[:, 2] / norm, -1.0, 1.0)
+    for bands, sectors in ((16, 20), (8, 10)):
+        band = np.minimum(((z + 1.0) * 0.5 * bands).astype(int), bands - 1)
+        lon = np.arctan2(d[:, 1], d[:, 0])
+        sector = np.minimum(((lon + np.pi) / (2 * np.pi) * sectors).astype(int), sectors - 1)
+        np.testing.assert_array_equal(cell_index(d, bands, sectors), band * sectors + sector)
