@@ -956,3 +956,12 @@ def test_fast_heading_encoders_agree_with_the_strict_ones(t, seq, h, th, u, fiel
         full = json.loads(strict_part[1])
         assert json.loads(comp[1]) == {k: full[k] for k in ("t", "seq", "field", "units",
                                                              "state")}
+
+
+def test_heading_encoders_treat_an_int_level_flag_like_the_strict_path():
+    """level_assumed given as 1/0: the fast paths hand over, the frame is the strict one."""
+    for level in (1, 0):
+        out = HeadingOutput(1.0, 1, 10.0, None, 0.1, "accepted", (1.0, 2.0, 3.0), "uT", level)
+        assert wire.encode_heading(out) == wire._encode_heading_strict(out)
+        assert json.loads(wire.heading_to_json(out)) == json.loads(
+            wire._heading_to_json_strict(out))

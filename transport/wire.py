@@ -360,19 +360,24 @@ def encode_gyro(sample: GyroSample) -> bytes:
     return _encode_vec(KIND_GYRO, sample)
 
 
+def _decode_vec_frame(kind: int, data: Any) -> Any:
+    fast = _decode_vec_fast(kind, data)
+    return fast if fast is not None else _decode_vec(kind, _frame(data, kind)[0])
+
+
 def decode_mag(data: bytes) -> MagSample:
     """MagSample from a binary frame; WireError if it is not a valid mag frame."""
-    return _decode_vec(KIND_MAG, _frame(data, KIND_MAG)[0])
+    return _decode_vec_frame(KIND_MAG, data)
 
 
 def decode_accel(data: bytes) -> AccelSample:
     """AccelSample from a binary frame; WireError if it is not a valid accel frame."""
-    return _decode_vec(KIND_ACCEL, _frame(data, KIND_ACCEL)[0])
+    return _decode_vec_frame(KIND_ACCEL, data)
 
 
 def decode_gyro(data: bytes) -> GyroSample:
     """GyroSample from a binary frame; WireError if it is not a valid gyro frame."""
-    return _decode_vec(KIND_GYRO, _frame(data, KIND_GYRO)[0])
+    return _decode_vec_frame(KIND_GYRO, data)
 
 
 def _units_code(units: str) -> int:
@@ -384,47 +389,24 @@ def _units_code(units: str) -> int:
 _HEADING_FRAME = struct.Struct("<2sBBdIBBffffffB")  # header + heading body, one pack
 
 
-def _opt_f(v: Any, flag: int) -> tuple[float, int] | None:
-    """(value, flag) of an optional finite float; (NaN, 0) for None; None otherwise."""
-    if v is None:
-        return math.nan, 0
-    if type(v) is float and math.isfinite(v):
-        return v, flag
-    return None
-
-
 def _encode_heading_fast(out: HeadingOutput) -> bytes | None:
     """The common case of :func:`encode_heading` in one pack, or None (strict path)."""
-    if type(out) is not HeadingOutput:
+    units = UNITS_CODES.get(out.units) if _heading_fast_ok(out) else None
+    if units is None:
         return None
-    t, seq = out.t_s, out.seq
-    state, units = STATE_CODES.get(out.state), UNITS_CODES.get(out.units)
-    if (type(t) is not float or not math.isfinite(t) or type(seq) is not int
-            or not 0 <= seq <= _UINT32_MAX or state is None or units is None):
-        return None
-    h = _opt_f(out.heading_deg, FLAG_HEADING_VALID)
-    th = _opt_f(out.true_heading_deg, FLAG_TRUE_HEADING_VALID)
-    u = _opt_f(out.uncertainty_deg, FLAG_UNCERTAINTY_VALID)
-    if h is None or th is None or u is None:
-        return None
-    f = out.field
-    if f is None:
-        cx = cy = cz = math.nan
-        flags = 0
-    else:
-        if type(f) is not tuple or len(f) != 3:
-            return None
-        cx, cy, cz = f
-        if not (type(cx) is float and type(cy) is float and type(cz) is float
-                and math.isfinite(cx) and math.isfinite(cy) and math.isfinite(cz)):
-            return None
-        flags = FLAG_FIELD_VALID
-    flags |= h[1] | th[1] | u[1] | (FLAG_LEVEL_ASSUMED if out.level_assumed is True else 0)
-    if out.level_assumed not in (True, False):
-        return None
+    h, th, u, f = out.heading_deg, out.true_heading_deg, out.uncertainty_deg, out.field
+    flags = ((0 if h is None else FLAG_HEADING_VALID)
+             | (0 if th is None else FLAG_TRUE_HEADING_VALID)
+             | (0 if u is None else FLAG_UNCERTAINTY_VALID)
+             | (0 if f is None else FLAG_FIELD_VALID)
+             | (FLAG_LEVEL_ASSUMED if out.level_assumed else 0))
+    nan = math.nan
+    cx, cy, cz = (nan, nan, nan) if f is None else f
     try:
-        return _HEADING_FRAME.pack(MAGIC, WIRE_VERSION, KIND_HEADING, t, seq, flags, state,
-                                   h[0], th[0], u[0], cx, cy, cz, units)
+        return _HEADING_FRAME.pack(MAGIC, WIRE_VERSION, KIND_HEADING, out.t_s, out.seq, flags,
+                                   STATE_CODES[out.state], nan if h is None else h,
+                                   nan if th is None else th, nan if u is None else u,
+                                   cx, cy, cz, units)
     except (OverflowError, struct.error):  # beyond float32: the strict path says which
         return None
 
@@ -742,11 +724,16 @@ def _fast_common(out: HeadingOutput) -> bool:
             and math.isfinite(x) and math.isfinite(y) and math.isfinite(z))
 
 
+def _heading_fast_ok(out: HeadingOutput) -> bool:
+    """``_fast_common`` and the heading's own values: finite floats or None, a bool."""
+    return (_fast_common(out) and _finite_or_none(out.heading_deg)
+            and _finite_or_none(out.true_heading_deg) and _finite_or_none(out.uncertainty_deg)
+            and type(out.level_assumed) is bool)
+
+
 def _heading_json_fast(out: HeadingOutput) -> bytes | None:
     """The common case of :func:`heading_to_json` through orjson, or None (strict path)."""
-    if not (_fast_common(out) and _finite_or_none(out.heading_deg)
-            and _finite_or_none(out.true_heading_deg) and _finite_or_none(out.uncertainty_deg)
-            and type(out.level_assumed) is bool):
+    if not _heading_fast_ok(out):
         return None
     return orjson.dumps({
         "t": out.t_s, "seq": out.seq, "heading_deg": out.heading_deg,
@@ -852,7 +839,20 @@ _JSON_ENCODERS = {
 }
 
 
+_PAYLOAD_CTX = {k: f"{name} payload" for k, name in _KIND_NAMES.items()}
+
+#: Encodings seen on the wire -> "json" | "binary" (the hot path of decode_payload).
+_FORMS: dict[str, str] = {
+    ENCODING_JSON: "json", "text/json": "json", ENCODING_BINARY: "binary",
+    "application/octet-stream": "binary",
+    **{binary_encoding(k): "binary" for k in (KIND_MAG, KIND_ACCEL, KIND_GYRO)},
+}
+
+
 def _form(data: bytes, encoding: Any, ctx: str) -> str:
+    form = _FORMS.get(encoding) if type(encoding) is str else None
+    if form is not None:  # the encodings seen on the wire, without string work
+        return form
     if encoding is not None:
         enc = (encoding if isinstance(encoding, str) else str(encoding)).strip().lower()
         if enc.startswith(_JSON_PREFIXES):
@@ -869,14 +869,6 @@ def _form(data: bytes, encoding: Any, ctx: str) -> str:
     )
 
 
-#: Encodings seen on the wire -> "json" | "binary" (the hot path of decode_payload).
-_FORMS: dict[str | None, str] = {
-    ENCODING_JSON: "json", "text/json": "json", ENCODING_BINARY: "binary",
-    "application/octet-stream": "binary",
-    **{binary_encoding(k): "binary" for k in (KIND_MAG, KIND_ACCEL, KIND_GYRO)},
-}
-
-
 def decode_payload(
     kind: int | str, data: bytes, encoding: str | None = None
 ) -> MagSample | AccelSample | GyroSample | HeadingOutput:
@@ -887,16 +879,7 @@ def decode_payload(
     encoding) sniffed: magic b"MS" is binary, a first non-blank "{" is JSON.
     """
     k = _kind_code(kind)
-    form = None
-    if type(data) is bytes:
-        form = _FORMS.get(encoding)
-        if form is None and encoding is None:  # sniffed, as below
-            form = "binary" if data[:2] == MAGIC else "json" if data[:1] == b"{" else None
-    if form is not None and k != KIND_HEADING:  # the hot path: a known encoding
-        fast = (_vec_from_json_fast if form == "json" else _decode_vec_fast)(k, data)
-        if fast is not None:
-            return fast
-    ctx = f"{_KIND_NAMES[k]} payload"
+    ctx = _PAYLOAD_CTX[k]
     if isinstance(data, str):
         return _JSON_DECODERS[k](data)
     b = _payload_bytes(data, ctx)
