@@ -8,7 +8,7 @@ import signal
 import sys
 import threading
 
-from magsphere.service import LATENCY_WINDOW, Service, declination_for
+from magsphere.service import Service, declination_for
 from magsphere.service_config import ENCODINGS, apply_flags, load_service_config
 from online.config import ConfigError
 
@@ -99,6 +99,6 @@ def main(args: argparse.Namespace) -> int:
                  st["dropped"])
         if st["latency_p99_ms"] is not None:
             log.info("in-service latency of the last %d headings: p50 %.3f ms, p99 %.3f ms, "
-                     "max %.3f ms", min(service._latency_n, LATENCY_WINDOW),
+                     "max %.3f ms", st["latency_samples"],
                      st["latency_p50_ms"], st["latency_p99_ms"], st["latency_max_ms"])
     return 0

@@ -449,13 +449,14 @@ class Service:
     def latency_ms(self) -> dict[str, float | None]:
         """p50/p99/max (ms) of the in-service latency of the last LATENCY_WINDOW raw
         frames answered at once (transport callback to the heading handed to the sinks;
-        frames held for their accelerometer sample are not counted)."""
+        frames held for their accelerometer sample are not counted), and how many."""
         n = min(self._latency_n, LATENCY_WINDOW)
         if n == 0:
-            return {"latency_p50_ms": None, "latency_p99_ms": None, "latency_max_ms": None}
+            return {"latency_samples": 0, "latency_p50_ms": None, "latency_p99_ms": None,
+                    "latency_max_ms": None}
         lat = self._latency_ns[:n] / 1e6
         p50, p99 = np.percentile(lat, [50, 99])
-        return {"latency_p50_ms": float(p50), "latency_p99_ms": float(p99),
+        return {"latency_samples": n, "latency_p50_ms": float(p50), "latency_p99_ms": float(p99),
                 "latency_max_ms": float(lat.max())}
 
     def periodic(self) -> None:

@@ -551,7 +551,8 @@ def test_status_reports_the_in_service_latency() -> None:
     from magsphere.service import LATENCY_WINDOW
 
     svc, sink = _order_service(window=0.0)
-    assert svc.status()["latency_p99_ms"] is None  # nothing answered yet
+    st0 = svc.status()
+    assert st0["latency_p99_ms"] is None and st0["latency_samples"] == 0  # nothing answered yet
     drive = simulate.make_drive("level", 200, 8)
     for i in range(len(drive.rec)):
         m, a, _ = simulate.samples_at(drive, i)
@@ -560,6 +561,7 @@ def test_status_reports_the_in_service_latency() -> None:
     st = svc.status()
     assert len(sink.outs) == 200
     assert 3.0 <= st["latency_p50_ms"] <= st["latency_p99_ms"] <= st["latency_max_ms"] < 1000
+    assert st["latency_samples"] == 200
     assert LATENCY_WINDOW >= 1000
 
 
