@@ -187,36 +187,30 @@ def _wait_for_line(child: Child, text: str, timeout_s: float = 20.0) -> None:
 
 
 @contextlib.contextmanager
+def _child(log_path: Path, port: int, cmd: list[str], ready: str) -> Iterator[Child]:
+    """Start ``cmd`` (output to ``log_path``), wait for its ``ready`` line, stop it after."""
+    with open(log_path, "wb") as logf:
+        proc = subprocess.Popen(cmd, cwd=REPO_ROOT, env=_env(), stdout=logf,
+                                stderr=subprocess.STDOUT)
+    child = Child(proc, log_path, port)
+    try:
+        _wait_for_line(child, ready)
+        yield child
+    finally:
+        child.stop()
+
+
 def service_child(tmp: Path, port: int, vehicle: str, encoding: str,
-                  extra: tuple[str, ...] = ()) -> Iterator[Child]:
-    log_path = tmp / f"service-{port}.log"
+                  extra: tuple[str, ...] = ()) -> contextlib.AbstractContextManager[Child]:
     cmd = [sys.executable, "-m", "magsphere", "run", "--vehicle", vehicle,
            "--listen", endpoint(port), "--state-dir", str(tmp / "state"), "--field-strength",
            str(F_UT), "--encoding", encoding, "--log-level", "INFO", *SERVICE_ARGS, *extra]
-    with open(log_path, "wb") as logf:
-        proc = subprocess.Popen(cmd, cwd=REPO_ROOT, env=_env(), stdout=logf,
-                                stderr=subprocess.STDOUT)
-    child = Child(proc, log_path, port)
-    try:
-        _wait_for_line(child, "magsphere running")
-        yield child
-    finally:
-        child.stop()
+    return _child(tmp / f"service-{port}.log", port, cmd, "magsphere running")
 
 
-@contextlib.contextmanager
-def echo_child(tmp: Path, port: int) -> Iterator[Child]:
-    log_path = tmp / f"echo-{port}.log"
+def echo_child(tmp: Path, port: int) -> contextlib.AbstractContextManager[Child]:
     cmd = [sys.executable, "-m", "benchmarks.service", "--echo-child", str(port)]
-    with open(log_path, "wb") as logf:
-        proc = subprocess.Popen(cmd, cwd=REPO_ROOT, env=_env(), stdout=logf,
-                                stderr=subprocess.STDOUT)
-    child = Child(proc, log_path, port)
-    try:
-        _wait_for_line(child, "echo ready")
-        yield child
-    finally:
-        child.stop()
+    return _child(tmp / f"echo-{port}.log", port, cmd, "echo ready")
 
 
 def run_echo(port: int) -> int:
