@@ -17,6 +17,7 @@ import time
 import uuid
 
 import can
+from testkit import wait_until
 
 from magsphere import simulate
 from magsphere.can_frontend import CanFrontend
@@ -75,14 +76,6 @@ class BusOffVirtualBus(can.BusABC):
         super().shutdown()
         self._inner.shutdown()
 
-
-def _wait(pred, timeout_s: float, step: float = 0.01):
-    deadline = time.monotonic() + timeout_s
-    while True:
-        v = pred()
-        if v or time.monotonic() >= deadline:
-            return v
-        time.sleep(step)
 
 
 def test_bus_off_outage_is_survived_and_counted() -> None:
@@ -144,16 +137,16 @@ def test_bus_off_outage_is_survived_and_counted() -> None:
         received_before = svc.status()["received"]
 
         ctl.off.set()  # bus-off
-        assert _wait(lambda: link.counters["bus_errors"] >= 1 and ctl.open_refused >= 2, 10.0)
+        assert wait_until(lambda: link.counters["bus_errors"] >= 1 and ctl.open_refused >= 2, 10.0)
         send(range(1500, 1600))  # on the bus meanwhile: lost for this node
         time.sleep(0.2)
         assert not link.is_open and runner.is_alive()
         ctl.off.clear()  # the bus recovers
-        assert _wait(lambda: link.is_open, 10.0)
+        assert wait_until(lambda: link.is_open, 10.0)
         send(range(1600, 3000))
         collect(1500 + 1400, 30.0)
-        assert _wait(lambda: any(s.get("can", {}).get("reconnects", 0) >= 1
-                                 for s in published), 10.0)
+        assert wait_until(lambda: any(s.get("can", {}).get("reconnects", 0) >= 1
+                                      for s in published), 10.0)
         st = svc.status("bus1")
     finally:
         svc.stop_event.set()

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
 import re
 import shutil
 import signal
@@ -21,6 +20,7 @@ import time
 from pathlib import Path
 
 import pytest
+from testkit import child_env, wait_until
 
 from magsphere import simulate
 from magsphere.persistence import load_calibration
@@ -39,14 +39,6 @@ def ep(port: int) -> str:
     assert 17600 <= port <= 17649, "tests/test_reliability_zenoh.py owns ports 17600-17649"
     return f"tcp/127.0.0.1:{port}"
 
-
-def _wait(pred, timeout_s: float, step: float = 0.01):
-    deadline = time.monotonic() + timeout_s
-    while True:
-        v = pred()
-        if v or time.monotonic() >= deadline:
-            return v
-        time.sleep(step)
 
 
 class Inbox:
@@ -121,11 +113,11 @@ def test_sensor_peer_goes_away_and_comes_back() -> None:
             sensor = Sensor(17600)
             try:
                 assert sensor.raw.wait_matching(10.0), f"round {rnd}: no subscriber match"
-                assert _wait(lambda r=rnd: conn()["connected"] == r + 1, 10.0), conn()
+                assert wait_until(lambda r=rnd: conn()["connected"] == r + 1, 10.0), conn()
                 assert not conn()["in_outage"]
                 sensor.send(drive, seqs)
                 # every raw sample of this round is answered, once, on the new session
-                got = _wait(lambda s=sensor, q=seqs: len(s.heading_seqs()) >= len(q), 30.0)
+                got = wait_until(lambda s=sensor, q=seqs: len(s.heading_seqs()) >= len(q), 30.0)
                 assert got, (rnd, len(sensor.heading_seqs()))
                 assert sensor.heading_seqs() == list(seqs)
                 last = json.loads(sensor.headings.snapshot()[-1])
@@ -134,7 +126,7 @@ def test_sensor_peer_goes_away_and_comes_back() -> None:
                                for p in sensor.headings.snapshot())
                 assert last["state"] == "accepted" and last["heading_deg"] is not None
                 # the outage is in the published status
-                st = _wait(lambda s=sensor, r=rnd: [
+                st = wait_until(lambda s=sensor, r=rnd: [
                     d for d in map(json.loads, s.status.snapshot())
                     if d["zenoh"]["connected"] == r + 1], 10.0)
                 assert st, sensor.status.snapshot()[-1:]
@@ -144,7 +136,7 @@ def test_sensor_peer_goes_away_and_comes_back() -> None:
             finally:
                 sensor.close()
             # the peer is gone: counted as an outage, and the service keeps running
-            assert _wait(lambda r=rnd: conn()["outages"] == r + 1, 10.0), conn()
+            assert wait_until(lambda r=rnd: conn()["outages"] == r + 1, 10.0), conn()
             assert conn()["in_outage"] and conn()["peers"] == 0
             time.sleep(0.2)  # an outage of a few tenths of a second
         st = svc.status(VEHICLE)
@@ -155,23 +147,16 @@ def test_sensor_peer_goes_away_and_comes_back() -> None:
         assert c["outage_s"] >= 0.4
 
 
-def _env() -> dict[str, str]:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        env[var] = "1"
-    return env
-
 
 def _start_service(port: int, state: Path, log: Path) -> subprocess.Popen:
     with open(log, "ab") as f:
         proc = subprocess.Popen(
             [sys.executable, "-m", "magsphere", "run", "--listen", ep(port), "--vehicle", VEHICLE,
              "--state-dir", str(state), "--field-strength", str(F)],
-            cwd=ROOT, env=_env(), stdout=subprocess.DEVNULL, stderr=f)
+            cwd=ROOT, env=child_env(), stdout=subprocess.DEVNULL, stderr=f)
     n = log.read_text().count("magsphere running")
-    ok = _wait(lambda: log.read_text().count("magsphere running") > n or proc.poll() is not None,
-               30.0)
+    ok = wait_until(
+        lambda: log.read_text().count("magsphere running") > n or proc.poll() is not None, 30.0)
     assert ok and proc.poll() is None, log.read_text()[-3000:]
     return proc
 
@@ -188,21 +173,21 @@ def test_service_killed_and_restarted_the_sensor_session_reconnects(tmp_path) ->
     try:
         assert sensor.raw.wait_matching(20.0)
         sensor.send(drive, range(0, 1200))
-        assert _wait(lambda: len(sensor.heading_seqs()) >= 1200, 30.0)
+        assert wait_until(lambda: len(sensor.heading_seqs()) >= 1200, 30.0)
         assert json.loads(sensor.headings.snapshot()[-1])["state"] == "accepted"
         record = state / f"{VEHICLE}.calibration.json"
-        assert _wait(record.exists, 10.0)
+        assert wait_until(record.exists, 10.0)
         proc.kill()  # SIGKILL: no clean shutdown
         proc.wait(10.0)
-        assert _wait(lambda: sensor.link.connections()["outages"] == 1, 10.0)
+        assert wait_until(lambda: sensor.link.connections()["outages"] == 1, 10.0)
         assert load_calibration(str(record)) is not None  # intact after kill -9
         sensor.send(drive, range(1200, 1250))  # nobody there: lost, and no error here
         proc = _start_service(port, state, log)
-        assert _wait(lambda: sensor.link.connections()["connected"] == 2, 20.0)
+        assert wait_until(lambda: sensor.link.connections()["connected"] == 2, 20.0)
         assert sensor.raw.wait_matching(20.0)
         n0 = len(sensor.heading_seqs())
         sensor.send(drive, range(1250, 2400))
-        assert _wait(lambda: len(sensor.heading_seqs()) >= n0 + 1150, 30.0)
+        assert wait_until(lambda: len(sensor.heading_seqs()) >= n0 + 1150, 30.0)
         after = [json.loads(p) for p in sensor.headings.snapshot()[n0:]]
         assert [h["seq"] for h in after] == list(range(1250, 2400))
         assert after[0]["state"] == "accepted" and after[0]["heading_deg"] is not None
@@ -295,7 +280,7 @@ def test_peer_without_the_right_credentials_is_refused(tmp_path, who) -> None:
         try:
             assert good.raw.wait_matching(10.0)
             good.send(drive, range(0, 50))
-            assert _wait(lambda: len(good.heading_seqs()) >= 50, 30.0)
+            assert wait_until(lambda: len(good.heading_seqs()) >= 50, 30.0)
             assert good.heading_seqs() == list(range(50))
             assert front.link.connections()["connected"] == 1
         finally:
@@ -318,7 +303,7 @@ def test_viewer_reads_headings_but_its_raw_frames_are_denied(tmp_path) -> None:
             assert sensor.raw.wait_matching(10.0)
             viewer.send(drive, range(0, 50))  # denied at the service
             sensor.send(drive, range(50, 100))
-            assert _wait(lambda: len(viewer.heading_seqs()) >= 50, 30.0)
+            assert wait_until(lambda: len(viewer.heading_seqs()) >= 50, 30.0)
             time.sleep(0.3)
             assert viewer.heading_seqs() == list(range(50, 100))  # the sensor's only
             assert sensor.heading_seqs() == list(range(50, 100))

@@ -15,7 +15,6 @@ import contextlib
 import dataclasses
 import json
 import math
-import os
 import signal
 import struct
 import subprocess
@@ -30,6 +29,7 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
+from testkit import child_env
 
 from magsphere import cli, simulate
 from magsphere.can_frontend import CanFrontend
@@ -71,13 +71,6 @@ def ep(port: int) -> str:
 
 # --------------------------------------------------------------------------- helpers
 
-
-def _env() -> dict[str, str]:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        env[var] = "1"
-    return env
 
 
 class ServiceProc:
@@ -121,7 +114,7 @@ def service(tmp: Path, port: int, *args: str, ready: bool = True):
     log_path = tmp / f"service-{port}-{uuid.uuid4().hex[:6]}.log"
     cmd = [sys.executable, "-m", "magsphere", "run", "--listen", ep(port), *args]
     with open(log_path, "wb") as logf:
-        proc = subprocess.Popen(cmd, cwd=ROOT, env=_env(), stdout=subprocess.DEVNULL,
+        proc = subprocess.Popen(cmd, cwd=ROOT, env=child_env(), stdout=subprocess.DEVNULL,
                                 stderr=logf)
     svc = ServiceProc(proc, log_path)
     try:
@@ -269,7 +262,7 @@ def drive_run(tmp_path_factory) -> DriveRun:
                 [sys.executable, "-m", "magsphere", "simulate", "--vehicle", "car1",
                  "--connect", ep(DRIVE_PORT), "--samples", str(DRIVE_SAMPLES), "--speed", "0",
                  "--scenario", "figure8+level", "--seed", str(DRIVE_SEED)],
-                cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=60)
+                cwd=ROOT, env=child_env(), capture_output=True, text=True, timeout=60)
             heads.wait(DRIVE_SAMPLES, 20.0)
             # a status message counting every frame of the drive
             stat.wait_for(lambda it: json.loads(it[1]).get("used", 0) >= 2 * DRIVE_SAMPLES,
@@ -928,7 +921,7 @@ def test_can_log_replay_candump_and_blf_give_identical_headings(tmp_path) -> Non
 def test_unknown_config_key_exits_2_naming_it(tmp_path, text, names) -> None:
     cfg = write_toml(tmp_path / "bad.toml", text)
     r = subprocess.run([sys.executable, "-m", "magsphere", "run", "--config", str(cfg),
-                        "--listen", ep(17506)], cwd=ROOT, env=_env(), capture_output=True,
+                        "--listen", ep(17506)], cwd=ROOT, env=child_env(), capture_output=True,
                        text=True, timeout=60)
     assert r.returncode == 2, r.stderr
     for name in names:
@@ -1007,7 +1000,7 @@ def test_example_config_documents_every_option(tmp_path) -> None:
     # valid for `magsphere run --config configs/service.toml` (loopback; test port)
     r = subprocess.run([sys.executable, "-m", "magsphere", "run", "--config", str(path),
                         "--listen", ep(17508), "--state-dir", str(tmp_path / "state"),
-                        "--duration", "0.5"], cwd=ROOT, env=_env(), capture_output=True,
+                        "--duration", "0.5"], cwd=ROOT, env=child_env(), capture_output=True,
                        text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     assert "declination" in r.stderr and "magsphere running" in r.stderr

@@ -22,6 +22,7 @@ import time
 import psutil
 import pytest
 import zenoh
+from testkit import wait_until
 
 from transport.zenoh_io import (
     DEFAULT_LISTEN,
@@ -42,15 +43,6 @@ def _ep(port: int) -> str:
     assert 17400 <= port <= 17499, "tests/test_zenoh_io.py owns ports 17400-17499 only"
     return f"tcp/127.0.0.1:{port}"
 
-
-def _wait(pred, timeout_s: float, step: float = 0.005):
-    """Poll ``pred`` until it returns a truthy value or the deadline passes."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        v = pred()
-        if v or time.monotonic() >= deadline:
-            return v
-        time.sleep(step)
 
 
 @contextlib.contextmanager
@@ -277,7 +269,7 @@ def test_pub_sub_bytes_with_encoding_and_attachment():
         assert pub.wait_matching(3.0) and bin_pub.wait_matching(3.0)
         pub.put(b'{"t": 1.0, "seq": 1, "field": [1, 2, 3]}')
         bin_pub.put(b"\x00\x01\x02\xff", attachment=b"seq=2")
-        assert _wait(lambda: len(inbox.snapshot()) >= 2, 3.0)
+        assert wait_until(lambda: len(inbox.snapshot()) >= 2, 3.0)
         got = inbox.snapshot()
         assert got[0] == (
             "vehicle/demo/mag/raw",
@@ -296,7 +288,7 @@ def test_pub_sub_bytes_with_encoding_and_attachment():
         assert time.perf_counter() - t0 < 3.0
 
         sub.undeclare()
-        assert _wait(lambda: not pub.matching, 3.0)
+        assert wait_until(lambda: not pub.matching, 3.0)
     with pytest.raises(TransportError, match="put on"):
         pub.put(b"after close")
     with pytest.raises(TransportError, match="not open"):
@@ -317,9 +309,9 @@ def test_callback_exception_is_counted_and_later_samples_arrive(caplog):
         assert pub.wait_matching(3.0)
         for p in (b"one", b"boom", b"two", b"boom", b"three"):
             pub.put(p)
-        assert _wait(lambda: len(good.snapshot()) == 3, 3.0)
+        assert wait_until(lambda: len(good.snapshot()) == 3, 3.0)
         assert [g[1] for g in good.snapshot()] == [b"one", b"two", b"three"]
-        assert _wait(lambda: a.counters["callback_errors"] == 2, 1.0)
+        assert wait_until(lambda: a.counters["callback_errors"] == 2, 1.0)
         assert sub.errors == 2 and sub.received == 5
     assert any("raised" in r.getMessage() and r.exc_info for r in caplog.records)
 
@@ -340,7 +332,7 @@ def test_queryable_reply_and_reply_err():
     with _pair(17414) as (a, b):
         a.queryable("vehicle/demo/mag/calibration", handler)
         # The declaration reaches b shortly after the connection: retry until answered.
-        replies = _wait(lambda: b.get_replies("vehicle/demo/mag/calibration", 0.5), 3.0)
+        replies = wait_until(lambda: b.get_replies("vehicle/demo/mag/calibration", 0.5), 3.0)
         assert len(replies) == 1 and not replies[0].ok
         assert replies[0].payload == b"no calibration yet"
         assert replies[0].encoding == "text/plain"
@@ -373,7 +365,7 @@ def test_fleet_queryable_replies_on_the_concrete_vehicle_key():
 
     with _pair(17432) as (a, b):
         a.queryable(key_for("vehicle/{vehicle}/mag/calibration", FLEET), handler)
-        got = _wait(lambda: b.get("vehicle/v7/mag/calibration", 0.5), 3.0)
+        got = wait_until(lambda: b.get("vehicle/v7/mag/calibration", 0.5), 3.0)
         assert got == [("vehicle/v7/mag/calibration", b'{"vehicle": "v7"}', "application/json")]
         # a wildcard get on a wildcard queryable has no single key to answer on
         err = b.get_replies("vehicle/*/mag/calibration", 1.0)
@@ -383,11 +375,11 @@ def test_fleet_queryable_replies_on_the_concrete_vehicle_key():
 def test_liveliness_token_seen_and_gone_after_undeclare():
     with _pair(17416) as (a, b):
         tok = a.declare_liveliness("vehicle/demo/alive/calib_service")
-        alive = _wait(lambda: b.liveliness_alive("vehicle/demo/alive/**", 0.5), 3.0)
+        alive = wait_until(lambda: b.liveliness_alive("vehicle/demo/alive/**", 0.5), 3.0)
         assert alive == ["vehicle/demo/alive/calib_service"]
         assert b.liveliness_alive("vehicle/*/alive/*", 0.5) == alive
         tok.undeclare()
-        assert _wait(lambda: b.liveliness_alive("vehicle/demo/alive/**", 0.5) == [], 3.0)
+        assert wait_until(lambda: b.liveliness_alive("vehicle/demo/alive/**", 0.5) == [], 3.0)
 
 
 def test_wildcard_fleet_subscription_extracts_vehicle_ids():
@@ -402,7 +394,7 @@ def test_wildcard_fleet_subscription_extracts_vehicle_ids():
             for v, p in pubs.items():
                 p.put(json.dumps({"seq": i, "v": v}).encode())
             other.put(b"{}")
-        assert _wait(lambda: len(inbox.snapshot()) >= 6, 3.0)
+        assert wait_until(lambda: len(inbox.snapshot()) >= 6, 3.0)
         time.sleep(0.05)
         got = inbox.snapshot()
         assert len(got) == 6
@@ -459,7 +451,7 @@ def test_client_mode_talks_to_a_listening_peer():
         pub = c.publisher("vehicle/c/heading", "application/json")
         assert pub.wait_matching(3.0)
         pub.put(b"{}")
-        assert _wait(lambda: inbox.snapshot(), 3.0)[0][1:3] == (b"{}", "application/json")
+        assert wait_until(lambda: inbox.snapshot(), 3.0)[0][1:3] == (b"{}", "application/json")
 
 
 def test_sockets_are_tcp_loopback_only_and_no_udp():
@@ -515,7 +507,7 @@ def test_cross_process_peer_receives_50_in_order():
             stderr=subprocess.PIPE,
         )
         try:
-            ok = _wait(lambda: len(inbox.snapshot()) >= n or child.poll() is not None, 8.0)
+            ok = wait_until(lambda: len(inbox.snapshot()) >= n or child.poll() is not None, 8.0)
             assert ok and len(inbox.snapshot()) >= n, (
                 f"got {len(inbox.snapshot())} of {n}; child rc={child.poll()}"
             )
