@@ -93,3 +93,20 @@ def fmt(x: float | None, digits: int = 3) -> str:
 
 def flush() -> None:
     sys.stdout.flush()
+
+
+def per_rep_ratio(a: Sequence[float], b: Sequence[float]) -> list[float]:
+    """Ratio of each repetition's time to the baseline's in the same repetition."""
+    return [x / y for x, y in zip(a, b, strict=True)]
+
+
+def stays_under(ns: Sequence[int], errs: Sequence[float | None], limit: float) -> int | None:
+    """First n from which every later error is < limit (None: never)."""
+    first = None
+    for n, e in zip(ns, errs, strict=True):
+        if e is not None and e < limit:
+            if first is None:
+                first = n
+        else:
+            first = None
+    return first

@@ -58,7 +58,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 from benchmarks import bound as crb  # noqa: E402
-from benchmarks._common import machine_line, pinning_warning, table  # noqa: E402
+from benchmarks._common import machine_line, pinning_warning, stays_under, table  # noqa: E402
 from benchmarks.peers import (  # noqa: E402
     METHODS,
     CalibrationFailed,
@@ -207,18 +207,6 @@ def _score(off: np.ndarray, mat: np.ndarray, rec: sim.Recording, ev: sim.Recordi
     spread = sim.field_spread(off, mat, np.asarray(ev.raw_clean)[used])
     oe = np.linalg.solve(rec.distortion.k, np.asarray(off) - true_offset)
     return h, spread, 100.0 * float(np.linalg.norm(oe)) / rec.field_strength
-
-
-def stays_under(ns: Sequence[int], errs: Sequence[float | None], limit: float) -> int | None:
-    """First n from which every later error is < limit (None: never)."""
-    first = None
-    for n, e in zip(ns, errs, strict=True):
-        if e is not None and e < limit:
-            if first is None:
-                first = n
-        else:
-            first = None
-    return first
 
 
 def run_one(row: Row, seed: int, n: int, methods: Sequence[Method]) -> Run:

@@ -36,7 +36,13 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from benchmarks._common import machine_line, median, pinning_warning, table  # noqa: E402
+from benchmarks._common import (  # noqa: E402
+    machine_line,
+    median,
+    pinning_warning,
+    stays_under,
+    table,
+)
 from magsphere import simulation as sim  # noqa: E402
 from online import FitModel, OnlineCalibrator  # noqa: E402
 from online.batch import fit_batch, fit_ellipsoid_li_griffiths  # noqa: E402
@@ -176,17 +182,10 @@ def _states(points: list[Point]) -> str:
     return ", ".join(f"{k} ×{v}" for k, v in c.most_common())
 
 
-def stays_under(run: Run, limit: float) -> int | None:
+def run_stays_under(run: Run, limit: float) -> int | None:
     """First checkpoint from which the online error is < limit at every later one."""
-    first = None
-    for cp in sorted(run.points):
-        v = run.points[cp].online
-        if v is not None and v < limit:
-            if first is None:
-                first = cp
-        else:
-            first = None
-    return first
+    cps = sorted(run.points)
+    return stays_under(cps, [run.points[cp].online for cp in cps], limit)
 
 
 def _batch_cell(values: list[float | None]) -> str:
@@ -258,7 +257,7 @@ def summary_rows(scenario: str, runs: list[Run], final: int) -> list[list[str]]:
     ls_ratios = [p.ls_now / p.batch for p in pts
                  if p.ls_now is not None and p.batch is not None and p.batch > 0]
     ls_cell = (f"{median(ls_ratios):.2f} / {max(ls_ratios):.2f}" if ls_ratios else "-")
-    under = [stays_under(r, STAY_UNDER_DEG) for r in runs]
+    under = [run_stays_under(r, STAY_UNDER_DEG) for r in runs]
     under_med = statistics.median_high([math.inf if u is None else u for u in under])
     under_med = None if math.isinf(under_med) else under_med
     under_worst = "never" if any(u is None for u in under) else str(max(under))

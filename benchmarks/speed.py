@@ -38,7 +38,13 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from benchmarks._common import machine_line, median, pinning_warning, table  # noqa: E402
+from benchmarks._common import (  # noqa: E402
+    machine_line,
+    median,
+    per_rep_ratio,
+    pinning_warning,
+    table,
+)
 from magsphere import simulation as sim  # noqa: E402
 from online import EstimatorConfig, OnlineCalibrator  # noqa: E402
 
@@ -111,10 +117,6 @@ def interleaved(cases: dict[str, Callable[[], object]], reps: int) -> dict[str, 
             cases[name]()
             times[name].append(time.perf_counter() - t0)
     return times
-
-
-def per_rep_ratio(a: list[float], b: list[float]) -> list[float]:
-    return [x / y for x, y in zip(a, b, strict=True)]
 
 
 def bench_per_sample(n: int, reps: int) -> None:

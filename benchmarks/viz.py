@@ -36,7 +36,13 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from benchmarks._common import machine_line, median, pinning_warning, table  # noqa: E402
+from benchmarks._common import (  # noqa: E402
+    machine_line,
+    median,
+    per_rep_ratio,
+    pinning_warning,
+    table,
+)
 from magsphere import simulation as sim  # noqa: E402
 from online import OnlineCalibrator  # noqa: E402
 from online.heading import magnetic_heading_deg_scalar  # noqa: E402
@@ -191,7 +197,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for name, label in labels.items():
         rate = [n / t for t in times[name]]
-        slow = median([t / b for t, b in zip(times[name], base, strict=True)])
+        slow = median(per_rep_ratio(times[name], base))
         extra_us = median([(t - b) / n * 1e6 for t, b in zip(times[name], base, strict=True)])
         size = f"{median(sizes[name]) / 1024 * 10_000 / n:.0f}" if sizes[name] else "-"
         keeps_up = "yes" if min(rate) >= RATE_HZ else "NO"
