@@ -498,27 +498,27 @@ def test_raw_sample_waits_for_the_accelerometer_sample_of_its_time() -> None:
     assert swapped.outs == ref.outs
     assert swapped_svc.counters["mag_held"] == len(drive.rec)
 
-    ahead_svc, ahead = _order_service()
     pairs = list(_frames(drive))
-    lead = 40  # the raw stream 40 samples (0.8 s) ahead, as in a burst
-    for i in range(len(pairs) + lead):
-        if i < len(pairs):
-            ahead_svc.process(pairs[i][1])
-        if i >= lead:
-            ahead_svc.process(pairs[i - lead][0])
+
+    def one_stream_ahead(leader: int, lead: int) -> tuple[Service, ListSink]:
+        """Frame ``leader`` (0 accel, 1 mag) of each pair ``lead`` pairs early."""
+        svc, sink = _order_service()
+        for i in range(len(pairs) + lead):
+            if i < len(pairs):
+                svc.process(pairs[i][leader])
+            if i >= lead:
+                svc.process(pairs[i - lead][1 - leader])
+        return svc, sink
+
+    # the raw stream 40 samples (0.8 s) ahead, as in a burst
+    ahead_svc, ahead = one_stream_ahead(1, 40)
     assert ahead.outs == ref.outs
     st = ahead_svc.status()
     assert st["mag_hold_timeouts"] == 0 and st["mag_waiting"] == 0
 
     # the other way round: the accelerometer stream 300 samples (6 s) ahead, more
     # than the pipeline's own history keeps
-    behind_svc, behind = _order_service()
-    lead = 300
-    for i in range(len(pairs) + lead):
-        if i < len(pairs):
-            behind_svc.process(pairs[i][0])
-        if i >= lead:
-            behind_svc.process(pairs[i - lead][1])
+    _, behind = one_stream_ahead(0, 300)
     assert behind.outs == ref.outs
 
 
