@@ -386,24 +386,6 @@ def test_warm_start_is_in_force_from_the_first_sample():
     assert est.calibration is cal
 
 
-def test_real_change_of_offset_is_detected_and_recalibrated():
-    rng = np.random.default_rng(71)
-    dist = sim.Distortion.random(rng, F_UT)
-    first = sim.tumble(3000, rng, distortion=dist, noise_rel=0.005)
-    shifted = sim.Distortion(dist.k, dist.offset + 0.2 * F_UT * np.array([1.0, 0.0, 0.0]))
-    second = sim.tumble(6000, rng, distortion=shifted, noise_rel=0.005)
-    est = OnlineCalibrator(field_strength=F_UT)
-    est.update_many(first.raw)
-    old = est.calibration
-    est.update_many(second.raw)
-    est.finish()
-    assert est.n_changes >= 1
-    new = est.calibration
-    assert new is not old
-    assert sim.heading_error_deg(new.offset, new.matrix, second).rms_deg < 0.2
-    assert math.isfinite(new.heading_uncertainty_deg)
-
-
 # ---------------------------------------------------------------- alignment
 def test_magnetometer_to_accelerometer_misalignment_is_estimated():
     """A sensor rotated by a few degrees: the ellipsoid cannot see it, the accelerometer can."""
@@ -646,6 +628,10 @@ def test_real_change_is_reported_reaccepted_within_bound_and_never_worse():
     assert est.n_changes >= 1 and Reason.FIELD_CHANGED in reasons, reasons
     assert reaccepted_at is not None and reaccepted_at <= 1500, reaccepted_at
     assert all(err(cal) <= old_err for cal in in_force), [err(c) for c in in_force]
+    est.finish()
+    new = est.calibration
+    assert new is not old and err(new) < 0.2
+    assert math.isfinite(new.heading_uncertainty_deg)
 
 
 def test_coverage_cell_index_matches_its_definition():
