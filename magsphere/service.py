@@ -59,6 +59,9 @@ MAX_AHEAD = 2000
 #: heading handed to the sinks) the status keeps for its p50/p99 (the most recent).
 LATENCY_WINDOW = 8192
 
+#: Status keys of Service.latency_ms.
+_LATENCY_KEYS = ("latency_samples", "latency_p50_ms", "latency_p99_ms", "latency_max_ms")
+
 #: Time (s) one call of Service.periodic may spend on status messages and writes
 #: before it lets the queued frames through (at least one vehicle per call).
 PERIODIC_BUDGET_S = 0.001
@@ -156,6 +159,7 @@ class Service:
         # in-service latency (ns) of the last LATENCY_WINDOW headings, a ring
         self._latency_ns = np.zeros(LATENCY_WINDOW, dtype=np.int64)
         self._latency_n = 0
+        self._round_latency: dict[str, Any] | None = None  # of the current status round
 
     # -------------------------------------------------------------- intake
     def submit(self, frame: Frame) -> None:
@@ -416,8 +420,14 @@ class Service:
                 _safe(sink.calibration, vehicle, cal)
 
     # -------------------------------------------------------------- status
-    def status(self, vehicle: str | None = None) -> dict:
-        """Process-level counters, plus the vehicle's when given."""
+    def status(self, vehicle: str | None = None,
+               latency: dict[str, Any] | None = None) -> dict:
+        """Process-level counters, plus the vehicle's when given.
+
+        ``latency``: the ``latency_ms()`` figures to report, when the caller has them
+        already (a status round reports the same ones for every vehicle; each
+        computation is a percentile over LATENCY_WINDOW values, 0.2 ms).
+        """
         up = time.monotonic() - self._t_start
         with self._lock:
             received = self.counters["received"]
@@ -440,7 +450,7 @@ class Service:
             # backlog was full), and those waiting for it now
             "estimator_behind": self.estimator_thread.behind if self.estimator_thread else 0,
             "estimator_pending": self.estimator_thread.pending if self.estimator_thread else 0,
-            **self.latency_ms(),
+            **(self.latency_ms() if latency is None else latency),
         }
         if vehicle is not None and vehicle in self.vehicles:
             d["vehicle"] = self.vehicles[vehicle].status()
@@ -452,12 +462,11 @@ class Service:
         frames held for their accelerometer sample are not counted), and how many."""
         n = min(self._latency_n, LATENCY_WINDOW)
         if n == 0:
-            return {"latency_samples": 0, "latency_p50_ms": None, "latency_p99_ms": None,
-                    "latency_max_ms": None}
+            return dict(zip(_LATENCY_KEYS, (0, None, None, None), strict=True))
         lat = self._latency_ns[:n] / 1e6
         p50, p99 = np.percentile(lat, [50, 99])
-        return {"latency_samples": n, "latency_p50_ms": float(p50), "latency_p99_ms": float(p99),
-                "latency_max_ms": float(lat.max())}
+        return dict(zip(_LATENCY_KEYS, (n, float(p50), float(p99), float(lat.max())),
+                        strict=True))
 
     def periodic(self) -> None:
         """Status messages and deferred persistence, once per vehicle every status_period_s.
@@ -473,6 +482,7 @@ class Service:
             pending = set(self._status_round)  # left over from the last round (rare)
             self._status_round.extend(v for v in self.vehicles if v not in pending)
             total = self.status()
+            self._round_latency = {k: total[k] for k in _LATENCY_KEYS}
             log.info("status: %d vehicles, received %d, used %d, dropped %d %s, %.0f frames/s",
                      total["vehicles"], total["received"], total["used"],
                      total["dropped_total"], total["dropped"] or "", total["rate_hz"])
@@ -484,7 +494,7 @@ class Service:
             p = self.vehicles.get(vid)
             if p is not None:
                 p.persist_if_due()
-                st = self.status(vid)
+                st = self.status(vid, self._round_latency)
                 for sink in self.sinks:
                     _safe(sink.status, vid, st)
             if time.perf_counter() >= deadline:

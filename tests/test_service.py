@@ -1029,3 +1029,37 @@ def test_systemd_unit() -> None:
     assert svc["KillSignal"] == "SIGTERM"
     assert svc["User"] and svc["User"] not in ("root", "0")
     assert sections["Install"]["WantedBy"] == "multi-user.target"
+
+
+def test_a_status_round_computes_the_latency_figures_once() -> None:
+    """Every vehicle's status message of a round carries the same process latency
+    figures, computed once per round (a percentile over LATENCY_WINDOW values)."""
+    import time as _time
+
+    cfg = ServiceConfig(service=ServiceSection(vehicle="*", state_dir="", field_strength=F,
+                                               reorder_window_s=0.0, status_period_s=0.5))
+    class StatusSink(ListSink):
+        def __init__(self) -> None:
+            super().__init__()
+            self.statuses: list[tuple[str, dict]] = []
+
+        def status(self, vehicle: str, status: dict) -> None:
+            self.statuses.append((vehicle, status))
+
+    sink = StatusSink()
+    svc = Service(cfg, sinks=[sink])
+    drive = simulate.make_drive("level", 50, 8)
+    for i in range(len(drive.rec)):
+        m, _, _ = simulate.samples_at(drive, i)
+        for v in ("a", "b", "c"):
+            svc.process(Frame("mag", v, m, None, _time.monotonic_ns()))
+    calls = []
+    real = svc.latency_ms
+    svc.latency_ms = lambda: calls.append(1) or real()
+    _time.sleep(0.51)
+    for _ in range(10):  # the round may span calls (PERIODIC_BUDGET_S); one round
+        svc.periodic()
+    assert len(calls) == 1
+    got = [s for v, s in sink.statuses if v in ("a", "b", "c")]
+    assert len(got) == 3 and all(s["latency_samples"] == 150 for s in got)
+    assert len({s["latency_p99_ms"] for s in got}) == 1
