@@ -64,9 +64,10 @@ class ZenohFrontend:
             streams.append(("accel", self.keys.accel))
         if self.cfg.service.gyro_fusion:
             streams.append(("gyro", self.keys.gyro))
-        for kind, template in streams:
-            self._subs.append(self.link.subscribe(key_for(template, vid),
-                                                  self._on_frame(kind, template)))
+        for kind, template in streams:  # a fleet: each vehicle's key declared (cached routes)
+            self._subs.append(self.link.subscribe(
+                key_for(template, vid), self._on_frame(kind, template),
+                declare_keys=2 * self.cfg.service.max_vehicles))
         self._queryable = self.link.queryable(key_for(self.keys.calibration, vid), self._on_query)
         if not self.fleet:
             self._alive(self.cfg.service.vehicle)

@@ -295,6 +295,35 @@ def test_pub_sub_bytes_with_encoding_and_attachment():
         a.subscribe("vehicle/demo/mag/raw", inbox)
 
 
+def test_wildcard_subscription_declares_each_key_seen_up_to_its_cap():
+    """A fleet (wildcard) subscription declares the concrete keys it sees to Zenoh, so
+    their routes are cached (benchmarks.service): once per key, at most ``declare_keys``
+    of them; the keys past the cap are delivered all the same and counted; nothing is
+    declared for a concrete subscription; closing undeclares them."""
+    with _pair(17434) as (a, b):
+        fleet, one = _Inbox(), _Inbox()
+        sub = a.subscribe("vehicle/*/mag/raw", fleet, declare_keys=3)
+        plain = a.subscribe("vehicle/v0/mag/raw", one)
+        pubs = [b.publisher(f"vehicle/v{j}/mag/raw", "text/plain", reliable_block=True)
+                for j in range(5)]
+        assert all(p.wait_matching(3.0) for p in pubs)
+        for rep in range(3):
+            for j, p in enumerate(pubs):
+                p.put(f"{j}:{rep}".encode())
+        assert wait_until(lambda: len(fleet.snapshot()) == 15, 3.0)
+        got = {(k, pl) for k, pl, _, _ in fleet.snapshot()}
+        assert got == {(f"vehicle/v{j}/mag/raw", f"{j}:{r}".encode())
+                       for j in range(5) for r in range(3)}  # all of them, cap or not
+        assert wait_until(lambda: len(one.snapshot()) == 3, 3.0)
+        assert sub.keys_declared == 3 and plain.keys_declared == 0
+        assert a.counters["keys_declared"] == 3
+        # the 2 keys past the cap: each of their 3 samples counted, none remembered
+        assert a.counters["samples_keys_over_cap"] == 6
+        assert a.counters["keys_not_declared"] == 0
+        sub.undeclare()
+        assert sub.keys_declared == 0
+
+
 def test_callback_exception_is_counted_and_later_samples_arrive(caplog):
     good = _Inbox()
 

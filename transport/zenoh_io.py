@@ -66,6 +66,9 @@ NO_CALIBRATION_TEXT = "no calibration yet"
 # 10 kHz must not flood the log).
 _LOG_FIRST = 5
 _LOG_EVERY = 1000
+#: Default cap on the concrete keys a wildcard subscription declares to Zenoh
+#: (see ``ZenohLink.subscribe``); 3 keys per vehicle of a 1000-vehicle fleet fit.
+DECLARE_KEYS_MAX = 4096
 
 SampleCallback = Callable[[str, bytes, "str | None", "bytes | None"], None]
 QueryHandler = Callable[[str, dict[str, str]], "tuple[bytes, str] | None"]
@@ -458,6 +461,14 @@ class Subscription:
         self.received = 0
         self.errors = 0
         self._sub: Any = None
+        #: concrete keys seen on a wildcard subscription -> their declared KeyExpr (None: not)
+        self._declared: dict[str, Any] = {}
+        self._session: zenoh.Session | None = None  # that declared them
+
+    @property
+    def keys_declared(self) -> int:
+        """How many concrete keys of this (wildcard) subscription are declared to Zenoh."""
+        return sum(1 for k in list(self._declared.values()) if k is not None)
 
     def undeclare(self) -> None:
         if self._sub is not None:
@@ -466,6 +477,13 @@ class Subscription:
             except zenoh.ZError:
                 pass
             self._sub = None
+        for ke in list(self._declared.values()):
+            if ke is not None and self._session is not None:
+                try:
+                    self._session.undeclare(ke)
+                except zenoh.ZError:  # the session is closed: nothing left to undeclare
+                    pass
+        self._declared.clear()
 
 
 class ZenohLink:
@@ -479,12 +497,16 @@ class ZenohLink:
         self.settings = settings if settings is not None else ZenohSettings()
         self._session: zenoh.Session | None = None
         self._lock = threading.Lock()
+        self._declare_lock = threading.Lock()  # one declaration per key seen
         self._counters: dict[str, int] = {
             "received": 0,
             "callback_errors": 0,
             "queries": 0,
             "query_handler_errors": 0,
             "deletes_ignored": 0,
+            "keys_declared": 0,
+            "keys_not_declared": 0,
+            "samples_keys_over_cap": 0,
         }
         self._entities: list[Any] = []
         self.open_seconds: float | None = None
@@ -632,26 +654,41 @@ class ZenohLink:
         return True
 
     # -- pub/sub -------------------------------------------------------------
-    def subscribe(self, key_expr: str, callback: SampleCallback) -> Subscription:
+    def subscribe(self, key_expr: str, callback: SampleCallback, *,
+                  declare_keys: int = DECLARE_KEYS_MAX) -> Subscription:
         """Call ``callback(key, payload, encoding, attachment)`` for every PUT on ``key_expr``.
 
         Runs on a Zenoh thread; keep it short. Exceptions are caught, logged and
         counted (``counters["callback_errors"]`` and ``Subscription.errors``).
+
+        On a wildcard ``key_expr``, each concrete key seen is declared to Zenoh
+        (``Session.declare_keyexpr``), at most ``declare_keys`` of them: Zenoh then
+        routes that key's later samples from a cached route instead of matching
+        the key against every declared resource on each sample (benchmarks.service,
+        docs/service.md). Samples of keys past the cap are delivered all the same,
+        routed uncached, and counted in ``counters["samples_keys_over_cap"]``; a key
+        Zenoh refuses to declare is counted in ``counters["keys_not_declared"]``.
         """
         _check_key(key_expr)
         sub = Subscription(key_expr)
+        sub._session = self.session
+        declared = sub._declared if _is_wild(key_expr) else None
+        cap = max(0, int(declare_keys))
 
         def on_sample(sample: zenoh.Sample) -> None:
             try:
                 if sample.kind != zenoh.SampleKind.PUT:
                     self._count("deletes_ignored")
                     return
+                key = str(sample.key_expr)
                 with self._lock:  # callbacks may run on several zenoh threads
                     sub.received += 1
                     self._counters["received"] += 1
+                if declared is not None and key not in declared:
+                    self._declare_seen(declared, key, cap)
                 att = sample.attachment
                 callback(
-                    str(sample.key_expr),
+                    key,
                     sample.payload.to_bytes(),
                     _encoding_str(sample.encoding),
                     att.to_bytes() if att is not None else None,
@@ -672,6 +709,24 @@ class ZenohLink:
             raise TransportError(f"cannot subscribe to {key_expr!r}: {exc}") from exc
         self._entities.append(sub)
         return sub
+
+    def _declare_seen(self, declared: dict[str, Any], key: str, cap: int) -> None:
+        """Declare ``key`` (a concrete key seen on a wildcard subscription), up to ``cap``."""
+        with self._declare_lock:
+            if key in declared:  # another zenoh thread was first
+                return
+            if len(declared) >= cap:  # not remembered either: the dict stays bounded
+                self._count("samples_keys_over_cap")
+                return
+            try:
+                declared[key] = self.session.declare_keyexpr(key)
+            except zenoh.ZError as exc:
+                declared[key] = None
+                self._count("keys_not_declared")
+                log.warning("cannot declare key %r to zenoh (its samples route uncached): %s",
+                            key, exc)
+                return
+        self._count("keys_declared")
 
     def publisher(self, key: str, encoding: str, *, reliable_block: bool = False) -> Publisher:
         """Declare a publisher on the concrete ``key``.
