@@ -172,6 +172,43 @@ def cpu_time_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+class CpuSampler:
+    """CPU time (s, user + system, all threads) of some processes, sampled every
+    ``period_s`` on a thread, so the cores each used over a time window can be read."""
+
+    def __init__(self, pids: dict[str, int], period_s: float = 0.02) -> None:
+        self.pids = pids
+        self.period_s = period_s
+        self._t: list[int] = []
+        self._cpu: dict[str, list[float]] = {name: [] for name in pids}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="cpu-sampler", daemon=True)
+
+    def _run(self) -> None:
+        while True:
+            self._t.append(time.monotonic_ns())
+            for name, pid in self.pids.items():
+                self._cpu[name].append(cpu_time_s(pid))
+            if self._stop.wait(self.period_s):
+                return
+
+    def __enter__(self) -> CpuSampler:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    def cores(self, name: str, t0_ns: int, t1_ns: int) -> float:
+        """Mean cores used by process ``name`` from t0_ns to t1_ns (monotonic ns)."""
+        if len(self._t) < 2 or t1_ns <= t0_ns:
+            return float("nan")
+        t = np.array(self._t, dtype=float)
+        c0, c1 = np.interp([t0_ns, t1_ns], t, np.array(self._cpu[name]))
+        return float((c1 - c0) / ((t1_ns - t0_ns) / 1e9))
+
+
 def _wait_for_line(child: Child, text: str, timeout_s: float = 20.0) -> None:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -486,6 +523,9 @@ class FleetResult:
     send_rate: float
     join_ms: float
     counters: dict
+    #: mean cores used over the measured phase: "publisher" (the child, its own
+    #: figure), "service" (the echo child or magsphere run) and "subscriber" (this process)
+    cores: dict[str, float] = field(default_factory=dict)
 
 
 FLEET_WARM = 25  # samples per vehicle while the vehicles join (0.5 s, not measured)
@@ -536,9 +576,11 @@ def run_publisher(spec_file: str) -> int:
             return 3
         sent_warm, _, _ = fleet_phase(pubs, raw, 0, warm, period)
         time.sleep(1.0)  # the joins' backlog drains
+        cpu0 = time.process_time()
         sent, late, rate = fleet_phase(pubs, raw, warm, per_vehicle, period)
+        cores = (time.process_time() - cpu0) / max((sent[-1] - sent[0]) / 1e9, 1e-9)
         np.savez(spec["out"], sent_warm=sent_warm, sent=sent, late=np.array(late),
-                 rate=np.array(rate))
+                 rate=np.array(rate), cores=np.array(cores))
         time.sleep(0.3)
     return 0
 
@@ -569,12 +611,16 @@ def bench_fleet(tmp: Path, quick: bool, encoding: str, port0: int,
                 subscribe_headings(c.link, headings)
                 if not path.startswith("bare"):
                     c.link.get_replies("vehicle/veh-0000/mag/calibration", 2.0)  # round trip
-                run_publisher_child(spec_file, 60 + 3 * duration, "fleet")
-                c.headings = headings
-                wait_quiet(c, (warm + per_vehicle) * n_veh)
+                with CpuSampler({"service": svc.proc.pid, "subscriber": os.getpid()}) as cpu:
+                    run_publisher_child(spec_file, 60 + 3 * duration, "fleet")
+                    c.headings = headings
+                    wait_quiet(c, (warm + per_vehicle) * n_veh)
                 got = list(headings)
         data = np.load(result)
         sent_warm, sent = data["sent_warm"], data["sent"]
+        cores = {"publisher": float(data["cores"])}
+        cores.update({name: cpu.cores(name, int(sent[0]), int(sent[-1]))
+                      for name in ("service", "subscriber")})
         join, lat = [], []
         for t_rx, key, payload in got:
             j = int(key.split("/")[1][4:])
@@ -585,7 +631,8 @@ def bench_fleet(tmp: Path, quick: bool, encoding: str, port0: int,
                 lat.append(t_rx - sent[(i - warm) * n_veh + j])
         out.append(FleetResult(path, n_veh, len(sent), len(lat), np.array(lat, dtype=np.int64),
                                float(data["late"]), float(data["rate"]),
-                               max(join, default=float("nan")) / 1e6, svc.final_counters()))
+                               max(join, default=float("nan")) / 1e6, svc.final_counters(),
+                               cores))
     return out
 
 
@@ -671,19 +718,27 @@ def report_fleet(fleet: list[FleetResult], fleet_encoding: str) -> None:
                      fmt(1e6 * r.counters.get("cpu_s", float("nan"))
                          / (r.sent + FLEET_WARM * r.vehicles)),
                      r.counters.get("dropped") or ("-" if r.path.startswith("bare")
-                                                   else "none")])
+                                                   else "none"),
+                     " + ".join(fmt(r.cores.get(k, float("nan")))
+                                for k in ("publisher", "service", "subscriber"))
+                     + f" = {fmt(sum(r.cores.values()))}"])
         if r.path.startswith("magsphere") and frac >= 0.999 and p99 < TARGET_P99_MS:
             ok = max(ok, r.vehicles)
     print(table(["path", "vehicles", "frames sent", "sent/s", "headings received",
                  "received fraction", "p50 ms", "p99 ms", "max ms", "publisher late max ms",
                  "join max ms", "in-service p50 ms", "in-service p99 ms",
-                 "service CPU µs/frame", "service dropped"], rows))
+                 "service CPU µs/frame", "service dropped",
+                 "cores: publisher + service + subscriber"], rows))
     print("\nbare zenoh echo (baseline, same run): a child that republishes every raw "
           "payload unchanged on the vehicle's heading key through one publisher per vehicle "
           "(`--echo-child`): the floor Zenoh and Python set on this machine.")
     print("\nservice CPU: user + system time of the service process (all its threads: "
           "Zenoh's, the processing and the estimator thread) from ready to stop, over every "
           "frame it was sent.")
+    print(f"\ncores: the mean CPU cores each process used over the measured phase (the "
+          f"publisher child's own figure; the others sampled from /proc every 20 ms), of "
+          f"the {os.cpu_count()} this machine has: when the total nears that, every "
+          f"process waits for a core and the latency is the machine's, not one process's.")
     print("\nin-service: from the service's transport callback to the heading handed to "
           "Zenoh, over the last 8192 headings (the service's own figure, status keys "
           "latency_p50_ms/latency_p99_ms); the rest of the end-to-end figure is Zenoh, "
