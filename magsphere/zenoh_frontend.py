@@ -154,7 +154,8 @@ class ZenohFrontend:
         self._pub(vehicle, "calibration", self.keys.calibration, wire.ENCODING_JSON).put(payload)
 
     def status(self, vehicle: str, status: dict) -> None:
-        status.setdefault("zenoh", self.link.connections())  # sessions gone and back
+        # sessions gone and back; the link's counters (callback errors, keys declared...)
+        status.setdefault("zenoh", {**self.link.connections(), "counters": self.link.counters})
         self._pub(vehicle, "status", self.keys.status, wire.ENCODING_JSON).put(
             wire.status_to_json(status))
 

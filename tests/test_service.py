@@ -29,7 +29,7 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
-from testkit import child_env
+from testkit import child_env, wait_until
 
 from magsphere import cli, simulate
 from magsphere.can_frontend import CanFrontend
@@ -748,13 +748,15 @@ def test_fleet_one_estimator_per_vehicle(tmp_path) -> None:
     # design), and the last ones could carry an older state. This test is about the
     # fleet, so the estimators run inline (test_estimator_thread.py covers the thread).
     cfg = write_toml(tmp_path / "service.toml",
-                     "[service]\nqueue_size = 100000\nestimator_thread = false\n")
-    heads, cals = Collector(), Collector()
+                     "[service]\nqueue_size = 100000\nestimator_thread = false\n"
+                     "status_period_s = 0.5\n")
+    heads, cals, status = Collector(), Collector(), Collector()
     with service(tmp_path, port, "--vehicle", "*", "--state-dir", str(tmp_path / "state"),
                  "--field-strength", "50", "--config", str(cfg)):
         with peer(port) as link:
             link.subscribe("vehicle/*/heading", heads)
             link.subscribe("vehicle/*/mag/calibration", cals)
+            link.subscribe("vehicle/*/mag/status", status)
             for v in vehicles:
                 sync(link, v)
             pubs = {v: publishers(link, v) for v in vehicles}
@@ -770,6 +772,14 @@ def test_fleet_one_estimator_per_vehicle(tmp_path) -> None:
                        for v in vehicles}
             unknown = link.get_replies("vehicle/fleet-x/mag/calibration", 5.0)
             alive = link.liveliness_alive("vehicle/*/alive/**", 2.0)
+            # each vehicle's raw and accel keys declared to Zenoh (cached routes), in the status
+            n_keys = 2 * len(vehicles)
+            declared = wait_until(lambda: [
+                z for z in (json.loads(p)["zenoh"]["counters"] for _, p, _ in status.wait(0, 0))
+                if z["keys_declared"] == n_keys], 10.0)
+            assert declared, [json.loads(p)["zenoh"] for _, p, _ in status.wait(0, 0)[-1:]]
+            assert declared[-1]["samples_keys_over_cap"] == 0
+            assert declared[-1]["callback_errors"] == 0
     by_vehicle: dict[str, list[dict]] = {v: [] for v in vehicles}
     for key, payload, _ in got:
         by_vehicle[key.split("/")[1]].append(json.loads(payload))
