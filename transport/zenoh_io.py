@@ -66,8 +66,8 @@ NO_CALIBRATION_TEXT = "no calibration yet"
 # 10 kHz must not flood the log).
 _LOG_FIRST = 5
 _LOG_EVERY = 1000
-#: Default cap on the concrete keys a wildcard subscription declares to Zenoh
-#: (see ``ZenohLink.subscribe``); 3 keys per vehicle of a 1000-vehicle fleet fit.
+#: Default cap on the concrete keys one wildcard subscription declares to Zenoh
+#: (see ``ZenohLink.subscribe``): one key per vehicle of a fleet of up to 4096.
 DECLARE_KEYS_MAX = 4096
 
 SampleCallback = Callable[[str, bytes, "str | None", "bytes | None"], None]
