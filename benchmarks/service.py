@@ -705,7 +705,7 @@ def report_sustained(res: list[SustainedResult], encoding: str) -> None:
 def report_fleet(fleet: list[FleetResult], fleet_encoding: str) -> None:
     print(f"### (c) fleet: K vehicles at 50 Hz each, spread over 20 ms ({fleet_encoding})\n")
     rows = []
-    ok = 0
+    ok = served = 0
     for r in fleet:
         frac = r.received / r.sent if r.sent else float("nan")
         p99 = ms(r.lat_ns, 99)
@@ -722,8 +722,11 @@ def report_fleet(fleet: list[FleetResult], fleet_encoding: str) -> None:
                      " + ".join(fmt(r.cores.get(k, float("nan")))
                                 for k in ("publisher", "service", "subscriber"))
                      + f" = {fmt(sum(r.cores.values()))}"])
-        if r.path.startswith("magsphere") and frac >= 0.999 and p99 < TARGET_P99_MS:
-            ok = max(ok, r.vehicles)
+        if r.path.startswith("magsphere") and frac >= 0.999:
+            if p99 < TARGET_P99_MS:
+                ok = max(ok, r.vehicles)
+            if not r.counters.get("dropped"):
+                served = max(served, r.vehicles)
     print(table(["path", "vehicles", "frames sent", "sent/s", "headings received",
                  "received fraction", "p50 ms", "p99 ms", "max ms", "publisher late max ms",
                  "join max ms", "in-service p50 ms", "in-service p99 ms",
@@ -745,7 +748,8 @@ def report_fleet(fleet: list[FleetResult], fleet_encoding: str) -> None:
           "the publisher and this process's subscriber on the same two cores.")
     print(f"\nTarget >= {TARGET_VEHICLES} vehicles at 50 Hz (all received, p99 < "
           f"{TARGET_P99_MS:g} ms): {'met' if ok >= TARGET_VEHICLES else 'NOT met'} "
-          f"(largest K meeting it: {ok or 'none'})")
+          f"(largest K meeting it: {ok or 'none'}; largest K with every frame answered "
+          f"and none dropped, at any latency: {served or 'none'})")
 
 
 def main(argv: list[str] | None = None) -> int:
