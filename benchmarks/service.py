@@ -76,6 +76,10 @@ TARGET_FPS = 20_000
 TARGET_VEHICLES = 200
 #: Extra arguments of every service child (``--service-config FILE`` adds --config FILE).
 SERVICE_ARGS: list[str] = []
+#: The native echo binary (``--native-echo PATH``, built from benchmarks/native_echo):
+#: the fleet part then also runs it as a baseline without Python.
+NATIVE_ECHO: list[str] = []
+NATIVE_PATH = "bare zenoh echo, Rust (no Python)"
 _HEADING_SEQ = struct.Struct("<I")  # binary heading frame: seq at byte 12 (header 4 + t 8)
 
 
@@ -245,8 +249,10 @@ def service_child(tmp: Path, port: int, vehicle: str, encoding: str,
     return _child(tmp / f"service-{port}.log", port, cmd, "magsphere running")
 
 
-def echo_child(tmp: Path, port: int) -> contextlib.AbstractContextManager[Child]:
-    cmd = [sys.executable, "-m", "benchmarks.service", "--echo-child", str(port)]
+def echo_child(tmp: Path, port: int, native: bool = False
+               ) -> contextlib.AbstractContextManager[Child]:
+    cmd = ([*NATIVE_ECHO, str(port)] if native
+           else [sys.executable, "-m", "benchmarks.service", "--echo-child", str(port)])
     return _child(tmp / f"echo-{port}.log", port, cmd, "echo ready")
 
 
@@ -595,7 +601,8 @@ def bench_fleet(tmp: Path, quick: bool, encoding: str, port0: int,
     duration = 1.5 if quick else 3.0
     warm, per_vehicle = FLEET_WARM, int(50 * duration)
     out = []
-    runs = [(n, path) for n in counts for path in ("bare zenoh echo", "magsphere run")]
+    paths = ["bare zenoh echo", *([NATIVE_PATH] if NATIVE_ECHO else []), "magsphere run"]
+    runs = [(n, path) for n in counts for path in paths]
     for k, (n_veh, path) in enumerate(runs):
         port = port0 + k
         spec_file = tmp / f"fleet-{k}.json"
@@ -604,7 +611,7 @@ def bench_fleet(tmp: Path, quick: bool, encoding: str, port0: int,
                                          "per_vehicle": per_vehicle, "encoding": encoding,
                                          "out": str(result)}))
         headings: list[tuple[int, str, bytes]] = []
-        child = (echo_child(tmp, port) if path.startswith("bare")
+        child = (echo_child(tmp, port, native=path == NATIVE_PATH) if path.startswith("bare")
                  else service_child(tmp, port, "*", encoding))
         with child as svc:
             with client(port, encoding) as c:
@@ -734,7 +741,9 @@ def report_fleet(fleet: list[FleetResult], fleet_encoding: str) -> None:
                  "cores: publisher + service + subscriber"], rows))
     print("\nbare zenoh echo (baseline, same run): a child that republishes every raw "
           "payload unchanged on the vehicle's heading key through one publisher per vehicle "
-          "(`--echo-child`): the floor Zenoh and Python set on this machine.")
+          "(`--echo-child`): the floor Zenoh and Python set on this machine."
+          + (f" {NATIVE_PATH}: the same echo in Rust (benchmarks/native_echo), Zenoh's "
+             "own floor here." if NATIVE_ECHO else ""))
     print("\nservice CPU: user + system time of the service process (all its threads: "
           "Zenoh's, the processing and the estimator thread) from ready to stop, over every "
           "frame it was sent.")
@@ -769,6 +778,9 @@ def main(argv: list[str] | None = None) -> int:
                         default=None, help="run only these parts (default: all three)")
     parser.add_argument("--service-config", metavar="FILE", default=None,
                         help="a service TOML passed to every service child (A/B runs)")
+    parser.add_argument("--native-echo", metavar="PATH", default=None,
+                        help="the native echo binary (cargo build --release --manifest-path "
+                             "benchmarks/native_echo/Cargo.toml): a third path in (c)")
     parser.add_argument("--echo-child", type=int, default=None, help=argparse.SUPPRESS)
     parser.add_argument("--publisher-child", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -779,6 +791,12 @@ def main(argv: list[str] | None = None) -> int:
     encodings = ["json", "binary"] if args.encoding == "both" else [args.encoding]
     if args.service_config:
         SERVICE_ARGS[:] = ["--config", str(Path(args.service_config).resolve())]
+    if args.native_echo:
+        exe = Path(args.native_echo).resolve()
+        if not os.access(exe, os.X_OK):
+            parser.error(f"--native-echo {args.native_echo}: not an executable file (build it: "
+                         "cargo build --release --manifest-path benchmarks/native_echo/Cargo.toml)")
+        NATIVE_ECHO[:] = [str(exe)]
     counts = args.vehicles or ([50, 200] if args.quick else [50, 100, 200, 300])
     print("## magsphere service benchmark" + (" (--quick)" if args.quick else "") + "\n")
     print(machine_line() + "\n")
