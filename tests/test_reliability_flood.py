@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import threading
 
+from testkit import wait_until
+
 from magsphere import simulate
 from magsphere.service import Frame, Service
 from magsphere.service_config import ServiceConfig, ServiceSection, ZenohSection
@@ -90,10 +92,7 @@ def test_flood_while_the_loop_is_stalled_keeps_the_newest() -> None:
     finally:
         sink.release.set()
         # stop once the loop has taken everything
-        for _ in range(3000):
-            if svc.queue.empty() and len(sink.seqs) >= 11:
-                break
-            threading.Event().wait(0.01)
+        wait_until(lambda: svc.queue.empty() and len(sink.seqs) >= 11, 30.0)
         svc.stop_event.set()
         runner.join(30.0)
     assert not runner.is_alive()

@@ -29,7 +29,7 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
-from testkit import child_env, wait_until
+from testkit import child_env
 
 from magsphere import cli, simulate
 from magsphere.can_frontend import CanFrontend
@@ -536,26 +536,34 @@ def test_raw_samples_do_not_wait_for_a_stream_with_other_timestamps() -> None:
         assert len(sink.outs) == len(drive.rec)
 
 
-def test_status_reports_the_in_service_latency() -> None:
+def test_status_reports_the_in_service_latency(monkeypatch) -> None:
     """Frames stamped at arrival (as the transports do): the status carries p50/p99/max
     of arrival -> heading handed to the sinks, over the last LATENCY_WINDOW headings."""
-    import time as _time
+    import magsphere.service as service_mod
 
-    from magsphere.service import LATENCY_WINDOW
+    drive = simulate.make_drive("level", 200, 8)
+
+    def feed(svc, age_ms) -> None:
+        for i in range(len(drive.rec)):
+            m, a, _ = simulate.samples_at(drive, i)
+            svc.process(Frame("accel", "o", a, None, time.monotonic_ns()))
+            svc.process(Frame("mag", "o", m, None, time.monotonic_ns() - age_ms(i) * 1_000_000))
 
     svc, sink = _order_service(window=0.0)
     st0 = svc.status()
     assert st0["latency_p99_ms"] is None and st0["latency_samples"] == 0  # nothing answered yet
-    drive = simulate.make_drive("level", 200, 8)
-    for i in range(len(drive.rec)):
-        m, a, _ = simulate.samples_at(drive, i)
-        svc.process(Frame("accel", "o", a, None, _time.monotonic_ns()))
-        svc.process(Frame("mag", "o", m, None, _time.monotonic_ns() - 3_000_000))  # 3 ms ago
+    feed(svc, lambda i: 3)  # arrived 3 ms ago
     st = svc.status()
     assert len(sink.outs) == 200
     assert 3.0 <= st["latency_p50_ms"] <= st["latency_p99_ms"] <= st["latency_max_ms"] < 1000
     assert st["latency_samples"] == 200
-    assert LATENCY_WINDOW >= 1000
+    # only the last LATENCY_WINDOW headings count: the 150 old ones (500 ms) drop out
+    monkeypatch.setattr(service_mod, "LATENCY_WINDOW", 50)
+    svc, sink = _order_service(window=0.0)
+    feed(svc, lambda i: 500 if i < 150 else 3)
+    st = svc.status()
+    assert st["latency_samples"] == 50
+    assert 3.0 <= st["latency_max_ms"] < 400
 
 
 @pytest.mark.parametrize("value", [0.0, 0.5, float("nan")])
@@ -774,12 +782,12 @@ def test_fleet_one_estimator_per_vehicle(tmp_path) -> None:
             alive = link.liveliness_alive("vehicle/*/alive/**", 2.0)
             # each vehicle's raw and accel keys declared to Zenoh (cached routes), in the status
             n_keys = 2 * len(vehicles)
-            declared = wait_until(lambda: [
-                z for z in (json.loads(p)["zenoh"]["counters"] for _, p, _ in status.wait(0, 0))
-                if z["keys_declared"] == n_keys], 10.0)
-            assert declared, [json.loads(p)["zenoh"] for _, p, _ in status.wait(0, 0)[-1:]]
-            assert declared[-1]["samples_keys_over_cap"] == 0
-            assert declared[-1]["callback_errors"] == 0
+            item = status.wait_for(lambda it: json.loads(it[1])["zenoh"]["counters"][
+                "keys_declared"] == n_keys, 10.0)
+            assert item is not None, [json.loads(p)["zenoh"] for _, p, _ in status.wait(0, 0)[-1:]]
+            declared = json.loads(item[1])["zenoh"]["counters"]
+            assert declared["samples_keys_over_cap"] == 0
+            assert declared["callback_errors"] == 0
     by_vehicle: dict[str, list[dict]] = {v: [] for v in vehicles}
     for key, payload, _ in got:
         by_vehicle[key.split("/")[1]].append(json.loads(payload))
@@ -1044,8 +1052,6 @@ def test_systemd_unit() -> None:
 def test_a_status_round_computes_the_latency_figures_once() -> None:
     """Every vehicle's status message of a round carries the same process latency
     figures, computed once per round (a percentile over LATENCY_WINDOW values)."""
-    import time as _time
-
     cfg = ServiceConfig(service=ServiceSection(vehicle="*", state_dir="", field_strength=F,
                                                reorder_window_s=0.0, status_period_s=0.5))
     class StatusSink(ListSink):
@@ -1062,11 +1068,11 @@ def test_a_status_round_computes_the_latency_figures_once() -> None:
     for i in range(len(drive.rec)):
         m, _, _ = simulate.samples_at(drive, i)
         for v in ("a", "b", "c"):
-            svc.process(Frame("mag", v, m, None, _time.monotonic_ns()))
+            svc.process(Frame("mag", v, m, None, time.monotonic_ns()))
     calls = []
     real = svc.latency_ms
     svc.latency_ms = lambda: calls.append(1) or real()
-    _time.sleep(0.51)
+    time.sleep(0.51)
     for _ in range(10):  # the round may span calls (PERIODIC_BUDGET_S); one round
         svc.periodic()
     assert len(calls) == 1
