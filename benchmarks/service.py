@@ -220,7 +220,6 @@ def _wait_for_line(child: Child, text: str, timeout_s: float = 20.0) -> None:
             raise RuntimeError(f"child exited ({child.proc.returncode}):\n"
                                + child.log_path.read_text(errors="replace")[-3000:])
         if text in child.log_path.read_text(errors="replace"):
-            child.cpu_ready_s = cpu_time_s(child.proc.pid)
             return
         time.sleep(0.02)
     raise RuntimeError(f"child not ready after {timeout_s} s:\n"
@@ -236,6 +235,7 @@ def _child(log_path: Path, port: int, cmd: list[str], ready: str) -> Iterator[Ch
     child = Child(proc, log_path, port)
     try:
         _wait_for_line(child, ready)
+        child.cpu_ready_s = cpu_time_s(proc.pid)
         yield child
     finally:
         child.stop()
@@ -415,9 +415,8 @@ def measure_latency(port: int, encoding: str, n: int, rate_hz: float, name: str,
         wait_quiet(c, n)
         got = list(c.headings)
     lat = []
-    decode = raw_seq if name.startswith("bare") else heading_seq
     for t_rx, _key, payload in got:
-        i = decode(payload) - w
+        i = heading_seq(payload) - w  # (an echoed raw frame too)
         if 0 <= i < n:
             lat.append(t_rx - sent[i])
     return LatencyResult(name, n, len(lat), np.array(lat, dtype=np.int64), late)
@@ -531,7 +530,7 @@ class FleetResult:
     counters: dict
     #: mean cores used over the measured phase: "publisher" (the child, its own
     #: figure), "service" (the echo child or magsphere run) and "subscriber" (this process)
-    cores: dict[str, float] = field(default_factory=dict)
+    cores: dict[str, float]
 
 
 FLEET_WARM = 25  # samples per vehicle while the vehicles join (0.5 s, not measured)
