@@ -287,8 +287,6 @@ def _noise_map() -> np.ndarray:
     for k in range(N_AUG):
         z = np.zeros((N_AUG, N_AUG))
         z[k, 8] = z[8, k] = 1.0
-        if k == 8:
-            z[8, 8] = 1.0
         out[:, :, k] = _noise_information_slow(z)
     return out
 
