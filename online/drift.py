@@ -30,8 +30,8 @@ from .coverage import COARSE_BANDS, COARSE_SECTORS, N_COARSE, cell_index
 
 #: Fewest recent samples for the regression (4 coefficients).
 MIN_SAMPLES = 50
-#: Median of |x| for x ~ N(0, sigma^2) is 0.6745 sigma.
-_MEDIAN_ABS_TO_SIGMA = 1.4826
+#: Median of |x| for x ~ N(0, sigma^2) is 0.6745 sigma: sigma = 1.4826 median|x|.
+MEDIAN_ABS_TO_SIGMA = 1.4826
 
 
 class DriftMode(enum.StrEnum):
@@ -83,7 +83,7 @@ def offset_shift(raw: np.ndarray, offset: np.ndarray, w_unit: np.ndarray,
     s2 = float(res @ res) / max(raw.shape[0] - 4, 1)
     # sample noise from successive samples (a smooth misfit hardly changes between
     # them); what the regression leaves beyond it is model misfit
-    noise = _MEDIAN_ABS_TO_SIGMA * float(np.median(np.abs(np.diff(res)))) / math.sqrt(2.0)
+    noise = MEDIAN_ABS_TO_SIGMA * float(np.median(np.abs(np.diff(res)))) / math.sqrt(2.0)
     misfit = math.sqrt(max(s2 - noise * noise, 0.0))
     shift = beta[:3]
     try:

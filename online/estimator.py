@@ -62,8 +62,6 @@ _CHUNK = 1 << 16  # vectorised path: samples per block (stays in cache)
 #: Accelerometer samples outside this range of |f| (m/s^2) carry no usable tilt.
 _MIN_ACCEL, _MAX_ACCEL = 1e-3, 1e3
 STANDARD_GRAVITY = 9.80665  # m/s^2
-#: Median of |x| for x ~ N(0, sigma^2) is 0.6745 sigma: sigma = 1.4826 median|x|.
-_MEDIAN_ABS_TO_SIGMA = 1.4826
 
 
 def _quasi_static(acc: np.ndarray, tolerance: float) -> np.ndarray:
@@ -376,6 +374,12 @@ class OnlineCalibrator:
         self.reason = Reason.WARM_START
         self.message = "warm start from a stored calibration"
 
+    def _anchor_prior(self, e: Ellipsoid) -> None:
+        """Anchor the prior on ``e`` now, at the coverage seen so far."""
+        self._z_prior = self._prior_information(e)
+        self._prior_coverage = self.last_coverage
+        self._prior_set_at = self.n_decided
+
     def _prior_information(self, e: Ellipsoid) -> np.ndarray:
         w_sqrt = symmetric_sqrt(e.shape)
         pts = e.center + np.linalg.solve(w_sqrt, fibonacci_directions(_PRIOR_DIRECTIONS).T).T
@@ -500,8 +504,7 @@ class OnlineCalibrator:
             if cal.model is FitModel.ELLIPSOID:
                 # a full model's residual is the noise: gate at a multiple of it (a
                 # restricted model's residual is systematic, so it gets the wide gate)
-                gate = min(max(cfg.outlier_sigmas * cal.quality.fit_error, cfg.outlier_gate_min),
-                           cfg.outlier_gate)
+                gate = self._noise_gate(cal.quality.fit_error)
             w_unit = cal.matrix / cal.field_strength
             flags = _off_shell(raw, cal.offset, w_unit, gate)
             if self._gate_cells is not None and np.any(flags):
@@ -699,9 +702,15 @@ class OnlineCalibrator:
         res = np.abs(np.linalg.norm(c, axis=1) - 1.0)
         gate = cfg.outlier_gate
         if cal.model is FitModel.ELLIPSOID:
-            scale = _MEDIAN_ABS_TO_SIGMA * float(np.median(res))
-            gate = min(max(cfg.outlier_sigmas * scale, cfg.outlier_gate_min), cfg.outlier_gate)
+            gate = self._noise_gate(drift.MEDIAN_ABS_TO_SIGMA * float(np.median(res)))
         return res > gate
+
+    def _noise_gate(self, sigma: float) -> float:
+        """Outlier gate (relative |field| residual) of a full ellipsoid model whose
+        residual noise is ``sigma``: outlier_sigmas of it, within [outlier_gate_min,
+        outlier_gate]."""
+        cfg = self.config
+        return min(max(cfg.outlier_sigmas * sigma, cfg.outlier_gate_min), cfg.outlier_gate)
 
     def _recent_samples(self) -> np.ndarray:
         return self._recent[: self._recent_n]
@@ -716,10 +725,10 @@ class OnlineCalibrator:
     def _evaluate(self, *, force: bool = False) -> Decision:
         cfg = self.config
         every = cfg.evaluate_every
+        n_eff = self._n_fit if self._lam >= 1.0 else min(self._n_fit, 1.0 / (1.0 - self._lam))
         if self.calibration is not None:
             # fit again once the effective sample count grew by evaluate_growth,
             # within [evaluate_every, evaluate_every_accepted] samples from now
-            n_eff = self._n_fit if self._lam >= 1.0 else min(self._n_fit, 1.0 / (1.0 - self._lam))
             every = int(min(max(cfg.evaluate_growth * n_eff, cfg.evaluate_every),
                             cfg.evaluate_every_accepted))
         self._next_eval = self.n_arrived + every
@@ -729,7 +738,6 @@ class OnlineCalibrator:
         if self._gate_ref is not None and self._bad_ema > cfg.change_outlier_fraction:
             self._gate_ref = None  # the cold-start gate disagrees with the data: drop it
             self._bad_ema = 0.0
-        n_eff = self._n_fit if self._lam >= 1.0 else min(self._n_fit, 1.0 / (1.0 - self._lam))
         grew = self._n_fit - self._n_fit_at_fit >= cfg.evaluate_growth * n_eff
         # drift checks go with the candidate fits (evaluate_growth), and at least
         # every drift_check_every samples: cheap on long static runs
@@ -792,7 +800,7 @@ class OnlineCalibrator:
         self._flush()
         self._decay_to(self.n_decided)
         quiet = self._drift.mode is drift.DriftMode.STATIC and self._drift.hits == 0
-        moved = self._moved_since_snapshot(cal)
+        moved = self._moved_since_snapshot(cal) if quiet else None  # used only when quiet
         self._drift_snap = (self._z.copy(), self.n_decided)
         if quiet and moved is not None and moved <= cfg.drift_min_offset:
             # pre-test: the samples since the latest check, fitted with the shape of
@@ -866,9 +874,7 @@ class OnlineCalibrator:
             self._lam = 1.0 - 1.0 / memory
             cal = self.calibration
             if cal is not None and self.config.prior_weight_samples > 0:
-                self._z_prior = self._prior_information(cal.ellipsoid)
-                self._prior_set_at = self.n_decided
-                self._prior_coverage = self.last_coverage
+                self._anchor_prior(cal.ellipsoid)
         else:
             if self._z_prior is not None:
                 # the prior's accumulated part stays, as constant pseudo-samples
@@ -1173,9 +1179,7 @@ class OnlineCalibrator:
             ):
                 # re-anchor the prior only on a calibration the data alone support;
                 # anchoring on fits that lean on the prior would let it random-walk
-                self._z_prior = self._prior_information(d.candidate.ellipsoid)
-                self._prior_coverage = self.last_coverage
-                self._prior_set_at = self.n_decided
+                self._anchor_prior(d.candidate.ellipsoid)
         message = d.message
         if self.calibration is not None:
             self.state = EstimatorState.ACCEPTED
