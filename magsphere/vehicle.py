@@ -54,6 +54,8 @@ NORM_RESEED_AFTER = 250
 #: from the settled one.
 RATE_BLOCK = 50
 RATE_CHANGE_FACTOR = 1.5
+#: Two blocks agree on a new rate when their mean intervals are within this factor.
+RATE_AGREE_FACTOR = 1.2
 
 #: Every reason a sample can be refused or flagged (keys of ``faults``).
 FAULTS = ("mag_wrong_sensor", "mag_duplicate", "mag_time_backwards", "mag_zero",
@@ -293,7 +295,7 @@ class VehiclePipeline:
             self._dt_pending = None
             return
         p = self._dt_pending
-        if p is not None and p / 1.2 <= m <= p * 1.2:  # two blocks agree: a new rate
+        if p is not None and p / RATE_AGREE_FACTOR <= m <= p * RATE_AGREE_FACTOR:  # a new rate
             self.faults["mag_rate_changes"] += 1
             self._dt_ref, self._dt_pending = m, None
             log.info("%s: raw sample rate changed to %.1f Hz", self.settings.vehicle, 1.0 / m)
