@@ -877,7 +877,7 @@ def test_fast_json_decoder_agrees_with_the_strict_one(obj, dup, spaced):
     text = json.dumps(obj, separators=(", ", ": ") if spaced else (",", ":"))
     if dup and obj:  # a duplicated key: json.loads would silently keep the last one
         k = next(iter(obj))
-        text = text[:-1] + ("," if len(obj) else "") + json.dumps(k) + ":1}"
+        text = text[:-1] + "," + json.dumps(k) + ":1}"
     data = text.encode()
     strict = _strict(wire._vec_from_json_strict, wire.KIND_MAG, data)
     fast = wire._vec_from_json_fast(wire.KIND_MAG, data)
@@ -956,6 +956,20 @@ def test_fast_heading_encoders_agree_with_the_strict_ones(t, seq, h, th, u, fiel
         full = json.loads(strict_part[1])
         assert json.loads(comp[1]) == {k: full[k] for k in ("t", "seq", "field", "units",
                                                              "state")}
+
+
+def test_fast_paths_take_the_common_case():
+    """The fast paths accept a plain frame and output (and agree with the strict ones):
+    a fast path that always handed over would pass the agreement tests above."""
+    m = MagSample(1.5, 7, (12.25, -3.5, 40.0), 3)
+    assert wire._decode_vec_fast(wire.KIND_MAG, wire.encode_mag(m)) == m
+    out = HeadingOutput(1.25, 9, 123.5, 125.0, 0.25, "accepted", (20.0, -5.5, 40.0), "uT",
+                        False)
+    fast = wire._encode_heading_fast(out)
+    assert fast is not None and fast == wire._encode_heading_strict(out)
+    fast_json = wire._heading_json_fast(out)
+    assert fast_json is not None
+    assert json.loads(fast_json) == json.loads(wire._heading_to_json_strict(out))
 
 
 def test_heading_encoders_treat_an_int_level_flag_like_the_strict_path():
