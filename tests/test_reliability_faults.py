@@ -146,11 +146,65 @@ def test_clean_run_is_accepted_and_accurate() -> None:
     assert np.sqrt(np.mean(_err_deg(later) ** 2)) < 2.0
 
 
-def test_stuck_sensor_is_refused_after_stuck_s() -> None:
+def _faulty(name: str, sensor_id: int = 7, scale: float = 1e6):
+    """(pairs, checks to use) for one fault: the injections of the tests below and
+    of the table at the end (``scale``: of the "huge" samples)."""
     pairs = _pairs()
-    frozen = pairs[SEG.start][1].field
-    for i in range(SEG.start, SEG.start + 300):  # 6 s of the same value while turning
-        _replace_mag(pairs, i, field=frozen)
+    checks = ChecksSection()
+    if name == "stuck 6 s":
+        frozen = pairs[SEG.start][1].field
+        for i in range(SEG.start, SEG.start + 300):
+            _replace_mag(pairs, i, field=frozen)
+    elif name == "saturated 10 s":
+        rng_ = float(1.5 * np.abs(_drive().rec.raw).max())
+        for i in range(SEG.start, SEG.stop):
+            f = np.clip(np.asarray(pairs[i][1].field) + (3.0 * rng_, 0.0, 0.0), -rng_, rng_)
+            _replace_mag(pairs, i, field=tuple(f))
+        checks = ChecksSection(mag_range=rng_)
+    elif name == "clock back 0.8 s":
+        for i in range(SEG.start, SEG.start + 100):
+            a, m = pairs[i]
+            pairs[i] = (a, dataclasses.replace(m, t_s=m.t_s - 0.8))
+    elif name == "duplicates":
+        out = []
+        for i, p in enumerate(pairs):
+            out.append(p)
+            if SEG.start <= i < SEG.stop and (i - SEG.start) % 5 == 0:
+                out.append((None, p[1]))
+        pairs = out
+    elif name == "gap 5 min":
+        for i in range(SEG.start, N):
+            a, m = pairs[i]
+            pairs[i] = (dataclasses.replace(a, t_s=a.t_s + 300.0),
+                        dataclasses.replace(m, t_s=m.t_s + 300.0))
+    elif name == "other sensor":
+        for i in range(SEG.start, SEG.stop, 3):
+            f = np.asarray(pairs[i][1].field) * 0.6 + (20.0, -15.0, 5.0)
+            _replace_mag(pairs, i, field=tuple(f), sensor_id=sensor_id)
+    elif name == "all zero":
+        for i in range(SEG.start, SEG.stop, 4):
+            _replace_mag(pairs, i, field=(0.0, 0.0, 0.0))
+    elif name == "huge x1e6":
+        for i in range(SEG.start, SEG.stop, 7):
+            _replace_mag(pairs, i, field=tuple(np.asarray(pairs[i][1].field) * scale))
+    elif name == "spikes 30 F":
+        rng = np.random.default_rng(1)
+        for i in range(SEG.start, SEG.stop, 7):
+            v = rng.normal(size=3)
+            _replace_mag(pairs, i, field=tuple(np.asarray(pairs[i][1].field) + 30.0 * F * v))
+    elif name == "burst 40 % 4 s":
+        from magsphere import simulation as sim
+
+        d = _drive()
+        rec = sim.add_burst(d.rec, float(d.rec.t_s[SEG.start]), 4.0, rel=0.4,
+                            rng=np.random.default_rng(4))
+        for i in np.nonzero(rec.disturbed)[0]:
+            _replace_mag(pairs, int(i), field=tuple(rec.raw[i]))
+    return pairs, checks
+
+
+def test_stuck_sensor_is_refused_after_stuck_s() -> None:
+    pairs, _ = _faulty("stuck 6 s")  # 6 s of the same value while turning
     svc, sink = _run(pairs)
     refused = set(range(SEG.start + 25, SEG.start + 300))
     # the first stuck_s (0.5 s = 25 samples) of the run cannot be told from a sensor
@@ -167,25 +221,19 @@ def test_stuck_sensor_is_refused_after_stuck_s() -> None:
 
 
 def test_saturation_at_the_sensor_range_is_refused() -> None:
-    pairs = _pairs()
-    raw = _drive().rec.raw
-    rng_ = float(1.5 * np.abs(raw).max())  # the sensor's full scale: normal data stay below
-    for i in range(SEG.start, SEG.stop):  # a magnet near the sensor drives x to full scale
-        f = np.clip(np.asarray(pairs[i][1].field) + (3.0 * rng_, 0.0, 0.0), -rng_, rng_)
-        _replace_mag(pairs, i, field=tuple(f))
-    svc, sink = _run(pairs, ChecksSection(mag_range=rng_))
+    # a magnet near the sensor drives x to full scale (1.5x the largest normal value)
+    pairs, checks = _faulty("saturated 10 s")
+    assert checks.mag_range > 0
+    svc, sink = _run(pairs, checks)
     refused = set(range(SEG.start, SEG.stop))
     _check(svc, sink, "mag_saturated", len(refused), set(range(N)) - refused)
 
 
 def test_timestamps_going_backwards_and_a_clock_reset() -> None:
-    pairs = _pairs()
     d = _drive()
     # at 1500 the sensor's clock steps back 0.8 s: samples older than the newest one
     # seen are refused until the clock has caught up
-    for i in range(SEG.start, SEG.start + 100):
-        a, m = pairs[i]
-        pairs[i] = (a, dataclasses.replace(m, t_s=m.t_s - 0.8))
+    pairs, _ = _faulty("clock back 0.8 s")
     # at 2200 the sensor restarts (clock back to 0) and so does the IMU's
     t_reset = float(d.rec.t_s[2200])
     for i in range(2200, N):
@@ -211,23 +259,15 @@ def test_timestamps_going_backwards_and_a_clock_reset() -> None:
 
 
 def test_duplicated_frames_get_one_heading() -> None:
-    pairs = _pairs()
-    dup = list(range(SEG.start, SEG.stop, 5))
-    out = []
-    for i, p in enumerate(pairs):
-        out.append(p)
-        if i in dup:
-            out.append((None, p[1]))  # the same seq and t (and field) once more
+    dup = list(range(SEG.start, SEG.stop, 5))  # the same seq and t (and field) once more
+    out, _ = _faulty("duplicates")
+    assert len(out) == N + len(dup)
     svc, sink = _run(out)
     _check(svc, sink, "mag_duplicate", len(dup), set(range(N)))
 
 
 def test_gap_of_minutes_is_counted_and_headings_go_on() -> None:
-    pairs = _pairs()
-    for i in range(SEG.start, N):  # 5 minutes without any frame
-        a, m = pairs[i]
-        pairs[i] = (dataclasses.replace(a, t_s=a.t_s + 300.0),
-                    dataclasses.replace(m, t_s=m.t_s + 300.0))
+    pairs, _ = _faulty("gap 5 min")  # 5 minutes without any frame
     svc, sink = _run(pairs)
     _check(svc, sink, None, 0, set(range(N)))
     assert svc.vehicles["o"].faults["mag_gaps"] == 1
@@ -252,11 +292,9 @@ def test_sudden_sample_rate_changes() -> None:
 
 
 def test_samples_of_another_sensor_are_refused() -> None:
-    pairs = _pairs()
+    # a second magnetometer (id 7) on the same key: another offset and scale
     other = list(range(SEG.start, SEG.stop, 3))
-    for i in other:  # a second magnetometer on the same key: another offset and scale
-        f = np.asarray(pairs[i][1].field) * 0.6 + (20.0, -15.0, 5.0)
-        _replace_mag(pairs, i, field=tuple(f), sensor_id=7)
+    pairs, _ = _faulty("other sensor", sensor_id=7)
     svc, sink = _run(pairs)
     _check(svc, sink, "mag_wrong_sensor", len(other), set(range(N)) - set(other))
     # a configured id: only that sensor's samples are taken
@@ -266,10 +304,8 @@ def test_samples_of_another_sensor_are_refused() -> None:
 
 
 def test_all_zero_samples_are_refused() -> None:
-    pairs = _pairs()
     zero = list(range(SEG.start, SEG.stop, 4))
-    for i in zero:
-        _replace_mag(pairs, i, field=(0.0, 0.0, 0.0))
+    pairs, _ = _faulty("all zero")
     for i in range(SEG.start, SEG.stop, 9):  # and a dead accelerometer now and then
         a, m = pairs[i]
         pairs[i] = (dataclasses.replace(a, accel=(0.0, 0.0, 0.0)), m)
@@ -282,10 +318,8 @@ def test_all_zero_samples_are_refused() -> None:
 
 @pytest.mark.parametrize("scale", [30.0, 1e6, 1e300])
 def test_huge_values_are_refused(scale) -> None:
-    pairs = _pairs()
     huge = list(range(SEG.start, SEG.stop, 7))
-    for i in huge:
-        _replace_mag(pairs, i, field=tuple(np.asarray(pairs[i][1].field) * scale))
+    pairs, _ = _faulty("huge x1e6", scale=scale)
     svc, sink = _run(pairs)
     _check(svc, sink, "mag_implausible", len(huge), set(range(N)) - set(huge))
 
@@ -294,12 +328,8 @@ def test_huge_values_without_the_checks_publish_wrong_headings() -> None:
     """What the magnitude checks prevent: a spike's heading published with the
     calibration's confidence (the estimator alone keeps its fit, not the output).
     Either check alone keeps every spike from being published as a heading."""
-    pairs = _pairs()
     huge = list(range(SEG.start, SEG.stop, 7))
-    rng = np.random.default_rng(1)
-    for i in huge:  # 30x spikes in random directions
-        v = rng.normal(size=3)
-        _replace_mag(pairs, i, field=tuple(np.asarray(pairs[i][1].field) + 30.0 * F * v))
+    pairs, _ = _faulty("spikes 30 F")  # 30x spikes in random directions
     svc0, sink0 = _run(pairs, ChecksSection(max_norm_ratio=1e100, field_tolerance=0.0))
     assert len(sink0.outs) == N
     assert _err_deg(sink0.outs, set(huge)).max() > 20.0
@@ -371,67 +401,10 @@ def test_a_lasting_change_of_magnitude_is_learned_anew() -> None:
 # checks refuse and what happens with every check off (docs/reliability.md).
 
 
-def _faulty(name: str, sensor_id: int = 7):
-    """(pairs, checks to use) for one fault, as injected in the tests above."""
-    pairs = _pairs()
-    checks = ChecksSection()
-    if name == "stuck 6 s":
-        frozen = pairs[SEG.start][1].field
-        for i in range(SEG.start, SEG.start + 300):
-            _replace_mag(pairs, i, field=frozen)
-    elif name == "saturated 10 s":
-        rng_ = float(1.5 * np.abs(_drive().rec.raw).max())
-        for i in range(SEG.start, SEG.stop):
-            f = np.clip(np.asarray(pairs[i][1].field) + (3.0 * rng_, 0.0, 0.0), -rng_, rng_)
-            _replace_mag(pairs, i, field=tuple(f))
-        checks = ChecksSection(mag_range=rng_)
-    elif name == "clock back 0.8 s":
-        for i in range(SEG.start, SEG.start + 100):
-            a, m = pairs[i]
-            pairs[i] = (a, dataclasses.replace(m, t_s=m.t_s - 0.8))
-    elif name == "duplicates":
-        out = []
-        for i, p in enumerate(pairs):
-            out.append(p)
-            if SEG.start <= i < SEG.stop and (i - SEG.start) % 5 == 0:
-                out.append((None, p[1]))
-        pairs = out
-    elif name == "gap 5 min":
-        for i in range(SEG.start, N):
-            a, m = pairs[i]
-            pairs[i] = (dataclasses.replace(a, t_s=a.t_s + 300.0),
-                        dataclasses.replace(m, t_s=m.t_s + 300.0))
-    elif name == "other sensor":
-        for i in range(SEG.start, SEG.stop, 3):
-            f = np.asarray(pairs[i][1].field) * 0.6 + (20.0, -15.0, 5.0)
-            _replace_mag(pairs, i, field=tuple(f), sensor_id=sensor_id)
-    elif name == "all zero":
-        for i in range(SEG.start, SEG.stop, 4):
-            _replace_mag(pairs, i, field=(0.0, 0.0, 0.0))
-    elif name == "huge x1e6":
-        for i in range(SEG.start, SEG.stop, 7):
-            _replace_mag(pairs, i, field=tuple(np.asarray(pairs[i][1].field) * 1e6))
-    elif name == "spikes 30 F":
-        rng = np.random.default_rng(1)
-        for i in range(SEG.start, SEG.stop, 7):
-            v = rng.normal(size=3)
-            _replace_mag(pairs, i, field=tuple(np.asarray(pairs[i][1].field) + 30.0 * F * v))
-    elif name == "burst 40 % 4 s":
-        from magsphere import simulation as sim
-
-        d = _drive()
-        rec = sim.add_burst(d.rec, float(d.rec.t_s[SEG.start]), 4.0, rel=0.4,
-                            rng=np.random.default_rng(4))
-        for i in np.nonzero(rec.disturbed)[0]:
-            _replace_mag(pairs, int(i), field=tuple(rec.raw[i]))
-    return pairs, checks
-
-
-OFF = ChecksSection(stuck_s=0.0, max_norm_ratio=1e100, clock_reset_s=1e-9, field_tolerance=0.0)
-
-
 def _table() -> None:
     import sys
+
+    from benchmarks.soak import CHECKS_OFF
 
     ref = _clean()[0].vehicles["o"].estimator.calibration
     seg = set(range(SEG.start, SEG.stop))
@@ -440,15 +413,14 @@ def _table() -> None:
     for name in ("stuck 6 s", "saturated 10 s", "clock back 0.8 s", "duplicates", "gap 5 min",
                  "other sensor", "all zero", "huge x1e6", "spikes 30 F", "burst 40 % 4 s"):
         row = []
-        for ck in ("on", OFF):
-            if ck is OFF and name in ("duplicates", "all zero"):
+        for on in (True, False):
+            if not on and name in ("duplicates", "all zero"):
                 row.append(("-", "n/a (always on)", "n/a"))
                 continue
             # without the sensor id check the other sensor's samples look like ours
-            pairs, checks = _faulty(name, 7 if ck == "on" else 0)
-            ck = checks if ck == "on" else ck
+            pairs, checks = _faulty(name, 7 if on else 0)
             try:
-                svc, sink = _run(pairs, ck)
+                svc, sink = _run(pairs, checks if on else CHECKS_OFF)
             except Exception as exc:  # noqa: BLE001 - reported in the table
                 row.append((f"raised {exc!r}", "-", "-"))
                 continue
