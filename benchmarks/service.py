@@ -499,14 +499,12 @@ def bench_sustained(tmp: Path, quick: bool, encoding: str, port0: int,
         spec_file.write_text(json.dumps({"port": port, "vehicles": 1, "warm": SUSTAINED_WARM,
                                          "per_vehicle": n, "encoding": encoding,
                                          "period_s": 1.0 / rate, "out": str(result)}))
-        headings: list[tuple[int, str, bytes]] = []
         with service_child(tmp, port, "veh-0000", encoding) as svc:
             with client(port, encoding) as c:
-                subscribe_headings(c.link, headings)
+                c.subscribe()
                 run_publisher_child(spec_file, 60 + 3 * duration, "sustained-rate")
-                c.headings = headings
                 wait_quiet(c, SUSTAINED_WARM + n)
-                got = list(headings)
+                got = list(c.headings)
         data = np.load(result)
         sent = data["sent"]
         lat = [t_rx - sent[i - SUSTAINED_WARM] for t_rx, _key, payload in got
@@ -609,19 +607,17 @@ def bench_fleet(tmp: Path, quick: bool, encoding: str, port0: int,
         spec_file.write_text(json.dumps({"port": port, "vehicles": n_veh, "warm": warm,
                                          "per_vehicle": per_vehicle, "encoding": encoding,
                                          "out": str(result)}))
-        headings: list[tuple[int, str, bytes]] = []
         child = (echo_child(tmp, port, native=path == NATIVE_PATH) if path.startswith("bare")
                  else service_child(tmp, port, "*", encoding))
         with child as svc:
             with client(port, encoding) as c:
-                subscribe_headings(c.link, headings)
+                c.subscribe()
                 if not path.startswith("bare"):
                     c.link.get_replies("vehicle/veh-0000/mag/calibration", 2.0)  # round trip
                 with CpuSampler({"service": svc.proc.pid, "subscriber": os.getpid()}) as cpu:
                     run_publisher_child(spec_file, 60 + 3 * duration, "fleet")
-                    c.headings = headings
                     wait_quiet(c, (warm + per_vehicle) * n_veh)
-                got = list(headings)
+                got = list(c.headings)
         data = np.load(result)
         sent_warm, sent = data["sent_warm"], data["sent"]
         cores = {"publisher": float(data["cores"])}
