@@ -1,12 +1,12 @@
 """Side by side: accuracy and speed against the field's methods and the Cramér-Rao bound.
 
-Rows are simulated scenarios (``magsphere.simulation``), columns the methods of
+Rows are simulated scenarios (``magsphere.sim``), columns the methods of
 :mod:`benchmarks.peers` (sphere fit, ArduPilot, MotionCal, TWOSTEP, Crassidis
 UKF, the PyPI ``magcal`` package, magsphere online and batch). For every row and
 seed a recording is simulated (F = 50 uT, 50 Hz), every method calibrates it,
 and the calibration is scored against the truth:
 
-* **heading error**: ``magsphere.simulation.heading_error_deg(offset, matrix, rec)``
+* **heading error**: ``magsphere.sim.heading_error_deg(offset, matrix, rec)``
   -- the calibration alone applied to the clean readings, the best constant
   rotation removed, tilt-compensated with the true attitude, RMS over the
   recording (disturbed samples left out), degrees; median over seeds (a method
@@ -56,6 +56,8 @@ from dataclasses import dataclass, field  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
+from magsphere.online import EstimatorConfig, OnlineCalibrator  # noqa: E402
+from magsphere.online.batch import fit_sphere  # noqa: E402
 
 from benchmarks import bound as crb  # noqa: E402
 from benchmarks._common import machine_line, pinning_warning, stays_under, table  # noqa: E402
@@ -66,9 +68,7 @@ from benchmarks.peers import (  # noqa: E402
     available_methods,
 )
 from benchmarks.speed import bare_rls, interleaved  # noqa: E402
-from magsphere import simulation as sim  # noqa: E402
-from online import EstimatorConfig, OnlineCalibrator  # noqa: E402
-from online.batch import fit_sphere  # noqa: E402
+from magsphere import sim  # noqa: E402
 
 F_UT = 50.0
 RATE_HZ = 50.0

@@ -28,7 +28,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 from benchmarks._common import fmt, machine_line, table  # noqa: E402
-from magsphere import simulation as sim  # noqa: E402
+from magsphere import sim  # noqa: E402
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 BLOCK_ROWS = 2000

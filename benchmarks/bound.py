@@ -42,7 +42,7 @@ the attitudes is exact; nothing is approximated beyond the model itself.
 Heading error
 -------------
 The calibration-alone heading error of a calibration ``(b', W')`` on a recording
-is :func:`magsphere.simulation.heading_error_deg` (best constant rotation
+is :func:`magsphere.sim.heading_error_deg` (best constant rotation
 removed, tilt-compensated with the true roll and pitch, RMS over the used
 samples). Linearised about the truth, ``e_i = G_i dtheta``, with the Jacobian
 ``G`` (N x 9) taken by central differences of that same function, so the Kabsch
@@ -80,12 +80,12 @@ from dataclasses import dataclass  # noqa: E402
 
 import numpy as np  # noqa: E402
 import scipy.optimize  # noqa: E402
+from magsphere.online.batch import fit_batch  # noqa: E402
+from magsphere.online.extraction import calibration_from_ellipsoid  # noqa: E402
+from magsphere.online.types import CalibrationError, FitQuality  # noqa: E402
 
 from benchmarks._common import machine_line, pinning_warning, table  # noqa: E402
-from magsphere import simulation as sim  # noqa: E402
-from online.batch import fit_batch  # noqa: E402
-from online.extraction import calibration_from_ellipsoid  # noqa: E402
-from online.types import CalibrationError, FitQuality  # noqa: E402
+from magsphere import sim  # noqa: E402
 
 _ROWS = np.array([0, 1, 2, 0, 0, 1])
 _COLS = np.array([0, 1, 2, 1, 2, 2])

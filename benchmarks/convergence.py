@@ -4,7 +4,7 @@ For each scenario (tumble, figure8, level drive with the accelerometer) and seed
 random distortion (``Distortion.random(rng, 50.0)``) and a recording with 0.5 %
 noise are simulated. The samples are fed to ``OnlineCalibrator.update_many`` in
 pieces; at every checkpoint the calibration in force (``est.calibration``) is read
-and scored with ``magsphere.simulation.heading_error_deg(offset, matrix, rec)``:
+and scored with ``magsphere.sim.heading_error_deg(offset, matrix, rec)``:
 the calibration applied to the *clean* readings of the whole recording, the best
 constant rotation removed, RMS over all samples. The same score is computed for
 the batch reference fitted on the samples seen so far (``online.batch.fit_batch``:
@@ -35,6 +35,10 @@ from dataclasses import dataclass, field  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
+from magsphere.online import FitModel, OnlineCalibrator  # noqa: E402
+from magsphere.online.batch import fit_batch, fit_ellipsoid_li_griffiths  # noqa: E402
+from magsphere.online.extraction import calibration_from_ellipsoid  # noqa: E402
+from magsphere.online.types import CalibrationError, FitQuality  # noqa: E402
 
 from benchmarks._common import (  # noqa: E402
     machine_line,
@@ -43,11 +47,7 @@ from benchmarks._common import (  # noqa: E402
     stays_under,
     table,
 )
-from magsphere import simulation as sim  # noqa: E402
-from online import FitModel, OnlineCalibrator  # noqa: E402
-from online.batch import fit_batch, fit_ellipsoid_li_griffiths  # noqa: E402
-from online.extraction import calibration_from_ellipsoid  # noqa: E402
-from online.types import CalibrationError, FitQuality  # noqa: E402
+from magsphere import sim  # noqa: E402
 
 F_UT = 50.0
 NOISE_REL = 0.005

@@ -34,7 +34,8 @@ from benchmarks import accuracy, convergence
 try:  # the fingerprint must run on the tree before and after the package move
     from magsphere.online import OnlineCalibrator
     from magsphere.online.record import to_record
-    from magsphere.sim import simulation as sim
+
+    from magsphere import sim
 except ImportError:  # pragma: no cover - the tree before the move
     from magsphere import simulation as sim  # type: ignore[no-redef]
     from online import OnlineCalibrator  # type: ignore[no-redef]

@@ -57,14 +57,14 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 import zenoh  # noqa: E402
+from magsphere.online import OnlineCalibrator  # noqa: E402
+from magsphere.online.types import AccelSample, Calibration, MagSample  # noqa: E402
+from magsphere.transport import wire  # noqa: E402
+from magsphere.transport.zenoh_io import ZenohLink, ZenohSettings  # noqa: E402
 
 from benchmarks._common import fmt, machine_line, pinning_warning, table  # noqa: E402
 from magsphere import simulate  # noqa: E402
 from magsphere.persistence import save_calibration  # noqa: E402
-from online import OnlineCalibrator  # noqa: E402
-from online.types import AccelSample, Calibration, MagSample  # noqa: E402
-from transport import wire  # noqa: E402
-from transport.zenoh_io import ZenohLink, ZenohSettings  # noqa: E402
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 HOST = "127.0.0.1"

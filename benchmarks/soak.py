@@ -30,15 +30,15 @@ import tempfile  # noqa: E402
 import time  # noqa: E402
 
 import numpy as np  # noqa: E402
+from magsphere.online.config import EstimatorConfig  # noqa: E402
+from magsphere.online.types import AccelSample, MagSample  # noqa: E402
+from magsphere.transport import wire  # noqa: E402
 
 from benchmarks._common import machine_line, table  # noqa: E402
-from magsphere import simulation as sim  # noqa: E402
+from magsphere import sim  # noqa: E402
 from magsphere.service import Frame, Service  # noqa: E402
 from magsphere.service_config import ChecksSection, ServiceConfig, ServiceSection  # noqa: E402
 from magsphere.vehicle import VehiclePipeline, VehicleSettings  # noqa: E402
-from online.config import EstimatorConfig  # noqa: E402
-from online.types import AccelSample, MagSample  # noqa: E402
-from transport import wire  # noqa: E402
 
 RATE_HZ = 50.0
 F_UT = 50.0

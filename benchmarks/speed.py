@@ -37,6 +37,7 @@ from collections.abc import Callable  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
+from magsphere.online import EstimatorConfig, OnlineCalibrator  # noqa: E402
 
 from benchmarks._common import (  # noqa: E402
     machine_line,
@@ -45,8 +46,7 @@ from benchmarks._common import (  # noqa: E402
     pinning_warning,
     table,
 )
-from magsphere import simulation as sim  # noqa: E402
-from online import EstimatorConfig, OnlineCalibrator  # noqa: E402
+from magsphere import sim  # noqa: E402
 
 F_UT = 50.0
 REPO_ROOT = Path(__file__).resolve().parent.parent

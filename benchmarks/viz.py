@@ -35,6 +35,8 @@ import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
+from magsphere.online import OnlineCalibrator  # noqa: E402
+from magsphere.online.heading import magnetic_heading_deg_scalar  # noqa: E402
 
 from benchmarks._common import (  # noqa: E402
     machine_line,
@@ -43,9 +45,7 @@ from benchmarks._common import (  # noqa: E402
     pinning_warning,
     table,
 )
-from magsphere import simulation as sim  # noqa: E402
-from online import OnlineCalibrator  # noqa: E402
-from online.heading import magnetic_heading_deg_scalar  # noqa: E402
+from magsphere import sim  # noqa: E402
 
 F_UT = 50.0
 RATE_HZ = 1000.0
@@ -98,10 +98,11 @@ def service_rows(rec: sim.Recording, reps: int) -> None:
     Rerun sink saving to a file, at 1 kHz sample time."""
     import dataclasses
 
+    from magsphere.online.types import AccelSample, MagSample
+
     from magsphere.service import Frame, Service
     from magsphere.service_config import ServiceConfig, ServiceSection, VizSection
     from magsphere.viz_sink import RerunSink
-    from online.types import AccelSample, MagSample
 
     frames = []
     for i in range(len(rec)):
@@ -156,7 +157,7 @@ def main(argv: list[str] | None = None) -> int:
         print(warn)
     print()
 
-    from viz.rerun_view import EstimatorView, VizSettings  # rerun import: not timed
+    from magsphere.viz.rerun_view import EstimatorView, VizSettings  # rerun import: not timed
 
     rec = recording(n)
     t_all, raw_all, acc_all = rec.t_s.tolist(), rec.raw.tolist(), rec.accel.tolist()

@@ -5,10 +5,10 @@ from __future__ import annotations
 import logging
 import time
 
+from magsphere.online.types import AccelSample, Calibration, GyroSample, HeadingOutput, MagSample
 from magsphere.service import Frame, Service
 from magsphere.service_config import ServiceConfig
-from online.types import AccelSample, Calibration, GyroSample, HeadingOutput, MagSample
-from transport.can_io import DEFAULT_DBC_PATH, CanLink, CanSettings
+from magsphere.transport.can_io import DEFAULT_DBC_PATH, CanLink, CanSettings
 
 log = logging.getLogger(__name__)
 

@@ -35,13 +35,13 @@ import numpy as np
 
 from magsphere import demo, run, simulate
 from magsphere.csvlog import LogChunk, LogFormatError, LogStats, iter_log
+from magsphere.online.config import ConfigError, EstimatorConfig
+from magsphere.online.estimator import Decision, OnlineCalibrator
+from magsphere.online.heading import magnetic_heading_deg_scalar
+from magsphere.online.record import FORMAT, to_record
+from magsphere.online.types import Calibration, CalibrationError, InvalidSample
 from magsphere.persistence import load_calibration, record_json, write_text_atomic
 from magsphere.settings import load_estimator_config
-from online.config import ConfigError, EstimatorConfig
-from online.estimator import Decision, OnlineCalibrator
-from online.heading import magnetic_heading_deg_scalar
-from online.record import FORMAT, to_record
-from online.types import Calibration, CalibrationError, InvalidSample
 
 #: Most points a fit report plots (a log is subsampled to this many).
 _REPORT_MAX_POINTS = 200_000
@@ -246,7 +246,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
 def _write_fit_report(args: argparse.Namespace, source: str, log: LogChunk,
                       cal: Calibration | None, est: OnlineCalibrator) -> None:
     """--plot / --report: the report plots (also without an accepted calibration)."""
-    from viz.report import write_report, write_report_dir  # matplotlib only when asked
+    from magsphere.viz.report import write_report, write_report_dir  # matplotlib only when asked
 
     reason = "" if cal is not None else est.message
     kwargs = {"reason": reason, "candidate": est.candidate,
@@ -286,7 +286,7 @@ def _open_view(path: str, source: str):
             pass  # fail early, with a clear message, when the file cannot be written
     except OSError as exc:
         raise _UsageError(f"--rerun-save: cannot write {path}: {exc.strerror or exc}") from None
-    from viz.rerun_view import EstimatorView, VizSettings
+    from magsphere.viz.rerun_view import EstimatorView, VizSettings
 
     stem = os.path.splitext(os.path.basename(source))[0] or "log"
     rec_id = f"replay-{stem}-{datetime.now(UTC).strftime('%Y%m%dT%H%M%S.%fZ')}"

@@ -17,8 +17,8 @@ import sys
 
 import numpy as np
 
-from magsphere import simulation as sim
-from online import EstimatorState, OnlineCalibrator
+from magsphere import sim
+from magsphere.online import EstimatorState, OnlineCalibrator
 
 FIELD_UT = 50.0
 

@@ -25,7 +25,7 @@ import queue
 import threading
 from typing import Any
 
-from online.estimator import OnlineCalibrator
+from magsphere.online.estimator import OnlineCalibrator
 
 log = logging.getLogger(__name__)
 

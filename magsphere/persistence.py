@@ -14,8 +14,8 @@ import os
 import tempfile
 from typing import Any
 
-from online.record import from_record, to_record
-from online.types import Calibration, CalibrationError
+from magsphere.online.record import from_record, to_record
+from magsphere.online.types import Calibration, CalibrationError
 
 
 class PersistError(OSError):

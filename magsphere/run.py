@@ -8,9 +8,9 @@ import signal
 import sys
 import threading
 
+from magsphere.online.config import ConfigError
 from magsphere.service import Service, declination_for
 from magsphere.service_config import ENCODINGS, apply_flags, load_service_config
-from online.config import ConfigError
 
 log = logging.getLogger("magsphere.run")
 

@@ -27,9 +27,7 @@ from typing import Any, NamedTuple, Protocol
 import numpy as np
 
 from magsphere.estimator_thread import EstimatorThread
-from magsphere.service_config import ServiceConfig
-from magsphere.vehicle import VehiclePipeline, VehicleSettings
-from online.types import (
+from magsphere.online.types import (
     AccelSample,
     Calibration,
     GyroSample,
@@ -37,7 +35,9 @@ from online.types import (
     InvalidSample,
     MagSample,
 )
-from transport import wire
+from magsphere.service_config import ServiceConfig
+from magsphere.transport import wire
+from magsphere.vehicle import VehiclePipeline, VehicleSettings
 
 log = logging.getLogger(__name__)
 

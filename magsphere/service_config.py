@@ -20,9 +20,9 @@ from typing import Any
 
 import numpy as np
 
+from magsphere.online.config import ConfigError, EstimatorConfig
+from magsphere.online.heading_filter import HeadingFilterConfig
 from magsphere.settings import estimator_config_from_table, unknown_key
-from online.config import ConfigError, EstimatorConfig
-from online.heading_filter import HeadingFilterConfig
 
 ENCODINGS = ("json", "binary")
 TRANSPORTS = ("zenoh", "can")
@@ -296,7 +296,7 @@ class VizSection:
 
     def settings(self):
         """The viz package's settings (imported only when the view is enabled)."""
-        from viz.settings import VizSettings
+        from magsphere.viz.settings import VizSettings
 
         return VizSettings(save=self.save or None, connect=self.connect or None,
                            serve_grpc_port=self.serve_grpc_port or None, spawn=self.spawn,

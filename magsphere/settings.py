@@ -18,7 +18,7 @@ import tomllib
 from dataclasses import fields
 from typing import Any
 
-from online.config import ConfigError, EstimatorConfig
+from magsphere.online.config import ConfigError, EstimatorConfig
 
 __all__ = [
     "ESTIMATOR_TABLE", "estimator_config_from_table", "load_estimator_config", "unknown_key",

@@ -21,8 +21,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from magsphere import simulation as sim
-from online.types import AccelSample, GyroSample, HeadingOutput, MagSample
+from magsphere import sim
+from magsphere.online.types import AccelSample, GyroSample, HeadingOutput, MagSample
 
 FIELD_UT = 50.0
 SCENARIOS = ("figure8+level", "tumble", "figure8", "level", "tumble+level")
@@ -51,7 +51,7 @@ def make_drive(scenario: str, samples: int, seed: int, rate_hz: float = 50.0,
     """The scenario's recording: a random (seeded) soft and hard iron distortion.
 
     ``max_angle_deg`` bounds the distortion's non-orthogonality and misalignment
-    angles (see :meth:`magsphere.simulation.Distortion.random`); 0 gives a
+    angles (see :meth:`magsphere.sim.Distortion.random`); 0 gives a
     distortion without rotation (per-axis scale factors and offsets only).
     """
     rng = np.random.default_rng(seed)
@@ -123,8 +123,8 @@ class HeadingWatch:
 
 def _publish_zenoh(args: argparse.Namespace, drive: Drive, out=sys.stdout) -> int:
     from magsphere.service_config import KeysSection
-    from transport import wire
-    from transport.zenoh_io import ZenohLink, ZenohSettings, key_for
+    from magsphere.transport import wire
+    from magsphere.transport.zenoh_io import ZenohLink, ZenohSettings, key_for
 
     keys = KeysSection()
     vehicles = [args.vehicle] if args.vehicles <= 1 else [
@@ -214,7 +214,7 @@ def _final(out, watch: HeadingWatch, n: int, drive: Drive) -> int:
 def _write_can_log(args: argparse.Namespace, drive: Drive, out=sys.stdout) -> int:
     import can
 
-    from transport.can_io import CanCodec, CanSettings
+    from magsphere.transport.can_io import CanCodec, CanSettings
 
     codec = CanCodec.from_settings(CanSettings(interface="virtual", channel="sim"))
     t0 = 1_700_000_000.0

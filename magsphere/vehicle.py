@@ -21,14 +21,11 @@ import os
 import time
 from dataclasses import dataclass
 
-from magsphere.pairing import History
-from magsphere.persistence import PersistError, load_calibration, save_calibration
-from magsphere.service_config import ChecksSection
-from online.config import EstimatorConfig
-from online.estimator import OnlineCalibrator
-from online.heading import magnetic_heading_deg_scalar, true_heading_deg_scalar
-from online.heading_filter import HeadingFilter, HeadingFilterConfig, yaw_rate
-from online.types import (
+from magsphere.online.config import EstimatorConfig
+from magsphere.online.estimator import OnlineCalibrator
+from magsphere.online.heading import magnetic_heading_deg_scalar, true_heading_deg_scalar
+from magsphere.online.heading_filter import HeadingFilter, HeadingFilterConfig, yaw_rate
+from magsphere.online.types import (
     AccelSample,
     Calibration,
     CalibrationError,
@@ -36,6 +33,9 @@ from online.types import (
     HeadingOutput,
     MagSample,
 )
+from magsphere.pairing import History
+from magsphere.persistence import PersistError, load_calibration, save_calibration
+from magsphere.service_config import ChecksSection
 
 log = logging.getLogger(__name__)
 

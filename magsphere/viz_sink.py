@@ -15,8 +15,8 @@ import os
 
 import numpy as np
 
+from magsphere.online.types import Calibration, HeadingOutput
 from magsphere.service import Service
-from online.types import Calibration, HeadingOutput
 
 log = logging.getLogger(__name__)
 
@@ -40,7 +40,7 @@ class RerunSink:
     def _view(self, vehicle: str):
         v = self._views.get(vehicle)
         if v is None:
-            from viz.rerun_view import EstimatorView  # rerun only when asked for
+            from magsphere.viz.rerun_view import EstimatorView  # rerun only when asked for
 
             settings = self.settings
             if settings.save:

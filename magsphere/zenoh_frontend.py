@@ -6,11 +6,11 @@ import logging
 import threading
 import time
 
+from magsphere.online.types import Calibration, HeadingOutput
 from magsphere.service import Frame, Service
 from magsphere.service_config import ServiceConfig
-from online.types import Calibration, HeadingOutput
-from transport import wire
-from transport.zenoh_io import ZenohLink, ZenohSettings, key_for, vehicle_from_key
+from magsphere.transport import wire
+from magsphere.transport.zenoh_io import ZenohLink, ZenohSettings, key_for, vehicle_from_key
 
 log = logging.getLogger(__name__)
 

@@ -11,8 +11,7 @@ import pathlib
 
 import numpy as np
 import pytest
-
-from online.batch import (
+from magsphere.online.batch import (
     _geometric_jacobian,
     _geometric_residuals,
     fit_batch,
@@ -20,8 +19,8 @@ from online.batch import (
     fit_sphere,
     refine_geometric,
 )
-from online.seed_model import PAPER_MODEL, PAPER_OFFSET_V, k_matrix
-from online.types import CalibrationError, Ellipsoid
+from magsphere.online.seed_model import PAPER_MODEL, PAPER_OFFSET_V, k_matrix
+from magsphere.online.types import CalibrationError, Ellipsoid
 
 DATA_DIR = pathlib.Path(__file__).resolve().parents[2] / "shared" / "data" / "ck_explorer_accmag"
 TOL = 1e-6

@@ -28,7 +28,7 @@ from benchmarks.peers import (
     sphere,
     twostep,
 )
-from magsphere import simulation as sim
+from magsphere import sim
 
 F = 50.0
 

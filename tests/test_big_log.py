@@ -8,7 +8,7 @@ import sys
 
 import numpy as np
 
-from magsphere import simulation as sim
+from magsphere import sim
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CHILD = """

@@ -17,9 +17,8 @@ from pathlib import Path
 import can
 import cantools
 import pytest
-
-from online.types import AccelSample, GyroSample, HeadingOutput, MagSample
-from transport.can_io import (
+from magsphere.online.types import AccelSample, GyroSample, HeadingOutput, MagSample
+from magsphere.transport.can_io import (
     DEFAULT_DBC_PATH,
     REASON_CORRUPT_LOG,
     REASON_DLC,

@@ -15,12 +15,12 @@ from datetime import datetime
 
 import numpy as np
 import pytest
+from magsphere.online.config import ConfigError, EstimatorConfig
+from magsphere.online.heading import magnetic_heading_deg_scalar
+from magsphere.sim import Distortion, stationary, tumble
 
 from magsphere.cli import REPLAY_COLUMNS, main
 from magsphere.settings import load_estimator_config
-from magsphere.simulation import Distortion, stationary, tumble
-from online.config import ConfigError, EstimatorConfig
-from online.heading import magnetic_heading_deg_scalar
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared" / "data"

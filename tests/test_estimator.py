@@ -7,9 +7,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-
-from magsphere import simulation as sim
-from online import (
+from magsphere.online import (
     ConfigError,
     EstimatorConfig,
     EstimatorState,
@@ -17,11 +15,13 @@ from online import (
     OnlineCalibrator,
     Reason,
 )
-from online.batch import fit_batch, fit_ellipsoid_li_griffiths
-from online.extraction import calibration_from_ellipsoid
-from online.heading import magnetic_heading_deg
-from online.seed_model import PAPER_MODEL, PAPER_OFFSET_V, k_matrix
-from online.types import FitQuality
+from magsphere.online.batch import fit_batch, fit_ellipsoid_li_griffiths
+from magsphere.online.extraction import calibration_from_ellipsoid
+from magsphere.online.heading import magnetic_heading_deg
+from magsphere.online.seed_model import PAPER_MODEL, PAPER_OFFSET_V, k_matrix
+from magsphere.online.types import FitQuality
+
+from magsphere import sim
 
 F_UT = 50.0
 _Q = FitQuality(0, 0.0, 0.0, 0.0, True)
@@ -431,7 +431,7 @@ def test_alignment_can_be_disabled_and_without_accel_is_absent():
 def test_noise_information_is_the_noise_part_of_z():
     """E[Z(u + n)] - Z(u) = sigma^2 N(Z): the Jacobian part against finite
     differences, the whole against a Monte Carlo of noisy copies."""
-    from online import quadric
+    from magsphere.online import quadric
 
     rng = np.random.default_rng(3)
     u = rng.normal(size=(40, 3))
@@ -493,7 +493,7 @@ def _last_heading_error(cal, rec, n_last: int = 300) -> float:
 def test_offset_drift_is_detected_and_tracked():
     """0.2 F/h for 20 min at 10 Hz: without tracking the fit averages the run and
     lags by degrees; the drift is detected and the heading follows it."""
-    from online.drift import DriftMode
+    from magsphere.online.drift import DriftMode
 
     rec = _drifting_tumble(5, 12000)
     est = _run(rec.raw)
@@ -514,7 +514,7 @@ def test_static_recordings_never_switch_to_drift_tracking():
 
 
 def test_drift_tracking_ends_when_the_drift_stops():
-    from online.drift import DriftMode
+    from magsphere.online.drift import DriftMode
 
     drifting = _drifting_tumble(6, 12000)
     rng = np.random.default_rng(60)
@@ -550,7 +550,7 @@ def test_cold_start_spike_in_an_empty_direction_is_purged(seed):
 
 
 def test_offset_shift_regression_recovers_a_known_shift():
-    from online.drift import is_drift, offset_shift
+    from magsphere.online.drift import is_drift, offset_shift
 
     rng = np.random.default_rng(11)
     d = rng.normal(size=(500, 3))
@@ -636,7 +636,7 @@ def test_real_change_is_reported_reaccepted_within_bound_and_never_worse():
 
 def test_coverage_cell_index_matches_its_definition():
     """Equal-area cells: band from z = cos(colatitude), sector from the longitude."""
-    from online.coverage import cell_index
+    from magsphere.online.coverage import cell_index
 
     rng = np.random.default_rng(8)
     d = np.vstack([rng.normal(size=(5000, 3)) * 40.0, np.eye(3), -np.eye(3),

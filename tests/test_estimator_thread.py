@@ -7,13 +7,13 @@ import threading
 
 import numpy as np
 import pytest
+from magsphere.online.config import ConfigError
+from magsphere.online.types import HeadingOutput
 
 from magsphere import simulate
 from magsphere.estimator_thread import DeferredEstimator, EstimatorThread
 from magsphere.service import Frame, Service
 from magsphere.service_config import ServiceConfig, ServiceSection
-from online.config import ConfigError
-from online.types import HeadingOutput
 
 F = 50.0
 

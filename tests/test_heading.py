@@ -6,15 +6,14 @@ import math
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
-
-from online.heading import (
+from magsphere.online.heading import (
     horizontal_field,
     magnetic_heading_deg,
     magnetic_heading_deg_scalar,
     roll_pitch_rad,
     true_heading_deg,
 )
+from scipy.spatial.transform import Rotation
 
 G = 9.80665
 LEVEL = np.array([0.0, 0.0, -G])
@@ -165,7 +164,7 @@ def test_bad_input_raises():
 
 
 def test_true_heading_scalar_matches_the_vectorised_one():
-    from online.heading import true_heading_deg_scalar
+    from magsphere.online.heading import true_heading_deg_scalar
 
     rng = np.random.default_rng(5)
     for mag, dec in zip(rng.uniform(0, 360, 200), rng.uniform(-30, 30, 200), strict=True):

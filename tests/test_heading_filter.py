@@ -6,8 +6,7 @@ import math
 
 import numpy as np
 import pytest
-
-from online.heading_filter import HeadingFilter, HeadingFilterConfig, yaw_rate
+from magsphere.online.heading_filter import HeadingFilter, HeadingFilterConfig, yaw_rate
 
 
 def _wrap180(a):

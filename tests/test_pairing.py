@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import numpy as np
+from magsphere.online.types import AccelSample
 
 from magsphere.pairing import History
-from online.types import AccelSample
 
 
 def _acc(t: float, seq: int) -> AccelSample:

@@ -8,16 +8,16 @@ import math
 import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-
-from magsphere import simulation as sim
-from online import EstimatorConfig, OnlineCalibrator
-from online.heading import (
+from magsphere.online import EstimatorConfig, OnlineCalibrator
+from magsphere.online.heading import (
     horizontal_field,
     magnetic_heading_deg,
     magnetic_heading_deg_scalar,
     roll_pitch_rad,
 )
-from online.types import InvalidSample, MagSample
+from magsphere.online.types import InvalidSample, MagSample
+
+from magsphere import sim
 
 finite = st.floats(min_value=-1e6, max_value=1e6, allow_nan=False, allow_infinity=False)
 anyfloat = st.floats(allow_nan=True, allow_infinity=True, width=64)

@@ -7,11 +7,11 @@ import json
 
 import numpy as np
 import pytest
+from magsphere.online import OnlineCalibrator
+from magsphere.online.record import FORMAT, from_record, to_record
+from magsphere.online.types import CalibrationError
 
-from magsphere import simulation as sim
-from online import OnlineCalibrator
-from online.record import FORMAT, from_record, to_record
-from online.types import CalibrationError
+from magsphere import sim
 
 
 @pytest.fixture(scope="module")

@@ -17,13 +17,13 @@ import time
 import uuid
 
 import can
+from magsphere.transport.can_io import CAN_ERR_BUSOFF, CanLink, CanSettings
 from testkit import wait_until
 
 from magsphere import simulate
 from magsphere.can_frontend import CanFrontend
 from magsphere.service import Service
 from magsphere.service_config import CanSection, ServiceConfig, ServiceSection
-from transport.can_io import CAN_ERR_BUSOFF, CanLink, CanSettings
 
 F = 50.0
 

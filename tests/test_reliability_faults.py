@@ -25,12 +25,12 @@ from functools import cache
 
 import numpy as np
 import pytest
+from magsphere.online.heading import magnetic_heading_deg
+from magsphere.online.types import AccelSample, Calibration, HeadingOutput, MagSample
 
 from magsphere import simulate
 from magsphere.service import Frame, Service
 from magsphere.service_config import ChecksSection, ServiceConfig, ServiceSection
-from online.heading import magnetic_heading_deg
-from online.types import AccelSample, Calibration, HeadingOutput, MagSample
 
 F = 50.0
 N = 3000
@@ -193,7 +193,7 @@ def _faulty(name: str, sensor_id: int = 7, scale: float = 1e6):
             v = rng.normal(size=3)
             _replace_mag(pairs, i, field=tuple(np.asarray(pairs[i][1].field) + 30.0 * F * v))
     elif name == "burst 40 % 4 s":
-        from magsphere import simulation as sim
+        from magsphere import sim
 
         d = _drive()
         rec = sim.add_burst(d.rec, float(d.rec.t_s[SEG.start]), 4.0, rel=0.4,
@@ -349,7 +349,7 @@ def test_huge_values_without_the_checks_publish_wrong_headings() -> None:
 def test_disturbance_burst_headings_are_withheld_not_published_wrong() -> None:
     """A 40 % field disturbance for 4 s (a truck alongside): the samples whose
     |corrected| leaves F by more than checks.field_tolerance get a null heading."""
-    from magsphere import simulation as sim
+    from magsphere import sim
 
     d = _drive()
     rec = sim.add_burst(d.rec, float(d.rec.t_s[SEG.start]), 4.0, rel=0.4,
@@ -375,7 +375,7 @@ def test_disturbance_burst_headings_are_withheld_not_published_wrong() -> None:
 
 @pytest.mark.parametrize("value", [1.0, 0.5, 1e101, float("inf"), float("nan")])
 def test_impossible_max_norm_ratio_is_refused(value) -> None:
-    from online.config import ConfigError
+    from magsphere.online.config import ConfigError
 
     with pytest.raises(ConfigError, match="checks.max_norm_ratio"):
         ChecksSection(max_norm_ratio=value)

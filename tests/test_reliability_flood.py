@@ -10,12 +10,12 @@ from __future__ import annotations
 
 import threading
 
+from magsphere.online.types import Calibration, HeadingOutput, MagSample
 from testkit import wait_until
 
 from magsphere import simulate
 from magsphere.service import Frame, Service
 from magsphere.service_config import ServiceConfig, ServiceSection, ZenohSection
-from online.types import Calibration, HeadingOutput, MagSample
 
 F = 50.0
 

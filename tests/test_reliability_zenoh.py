@@ -20,6 +20,8 @@ import time
 from pathlib import Path
 
 import pytest
+from magsphere.transport import wire
+from magsphere.transport.zenoh_io import ZenohLink, ZenohSettings, make_config
 from testkit import child_env, wait_until
 
 from magsphere import simulate
@@ -27,8 +29,6 @@ from magsphere.persistence import load_calibration
 from magsphere.service import Service
 from magsphere.service_config import ServiceConfig, ServiceSection, ZenohSection
 from magsphere.zenoh_frontend import ZenohFrontend
-from transport import wire
-from transport.zenoh_io import ZenohLink, ZenohSettings, make_config
 
 ROOT = Path(__file__).resolve().parents[1]
 F = 50.0

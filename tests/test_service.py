@@ -29,6 +29,12 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
+from magsphere.online import OnlineCalibrator
+from magsphere.online.config import ConfigError, EstimatorConfig
+from magsphere.online.types import AccelSample, Calibration, HeadingOutput, MagSample
+from magsphere.transport import wire
+from magsphere.transport.can_io import CanCodec, CanSettings, samples_from_log
+from magsphere.transport.zenoh_io import ZenohLink, ZenohSettings
 from testkit import child_env
 
 from magsphere import cli, simulate
@@ -45,12 +51,6 @@ from magsphere.service_config import (
     apply_flags,
     load_service_config,
 )
-from online import OnlineCalibrator
-from online.config import ConfigError, EstimatorConfig
-from online.types import AccelSample, Calibration, HeadingOutput, MagSample
-from transport import wire
-from transport.can_io import CanCodec, CanSettings, samples_from_log
-from transport.zenoh_io import ZenohLink, ZenohSettings
 
 ROOT = Path(__file__).resolve().parents[1]
 HOST = "127.0.0.1"

@@ -1,13 +1,13 @@
-"""Tests of the simulator and of its heading-error evaluation (magsphere.simulation)."""
+"""Tests of the simulator and of its heading-error evaluation (magsphere.sim)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
+from magsphere.online.seed_model import PAPER_MODEL, PAPER_OFFSET_V, k_matrix
 from scipy.spatial.transform import Rotation
 
-from magsphere import simulation as sim
-from online.seed_model import PAPER_MODEL, PAPER_OFFSET_V, k_matrix
+from magsphere import sim
 
 F = 50.0
 

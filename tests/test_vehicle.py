@@ -9,16 +9,16 @@ import time
 
 import numpy as np
 import pytest
+from magsphere.online.config import EstimatorConfig
+from magsphere.online.heading import magnetic_heading_deg
+from magsphere.online.heading_filter import HeadingFilterConfig
+from magsphere.online.types import AccelSample, GyroSample, MagSample
 from scipy.spatial.transform import Rotation
 
-from magsphere import simulation as sim
+from magsphere import sim
 from magsphere.persistence import load_calibration, save_calibration
 from magsphere.service_config import ChecksSection
 from magsphere.vehicle import PERSIST_RETRY_S, VehiclePipeline, VehicleSettings
-from online.config import EstimatorConfig
-from online.heading import magnetic_heading_deg
-from online.heading_filter import HeadingFilterConfig
-from online.types import AccelSample, GyroSample, MagSample
 
 F = 50.0
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

@@ -25,19 +25,20 @@ import pytest
 rr = pytest.importorskip("rerun")
 pytest.importorskip("matplotlib")
 
-from magsphere.cli import main  # noqa: E402
-from magsphere.simulation import Distortion, figure8, stationary, tumble  # noqa: E402
-from online.batch import fit_batch  # noqa: E402
-from online.estimator import OnlineCalibrator  # noqa: E402
-from online.types import Ellipsoid  # noqa: E402
-from viz.report import coverage_counts, write_report, write_report_dir  # noqa: E402
-from viz.rerun_view import (  # noqa: E402
+from magsphere.online.batch import fit_batch  # noqa: E402
+from magsphere.online.estimator import OnlineCalibrator  # noqa: E402
+from magsphere.online.types import Ellipsoid  # noqa: E402
+from magsphere.sim import Distortion, figure8, stationary, tumble  # noqa: E402
+from magsphere.viz.report import coverage_counts, write_report, write_report_dir  # noqa: E402
+from magsphere.viz.rerun_view import (  # noqa: E402
     EstimatorView,
     VizSettings,
     ellipsoid_pose,
     gate_passes,
     rerun_cli_path,
 )
+
+from magsphere.cli import main  # noqa: E402
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared" / "data"

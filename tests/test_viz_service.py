@@ -5,12 +5,12 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+from magsphere.online.types import AccelSample, MagSample
 
-from magsphere import simulation as sim
+from magsphere import sim
 from magsphere.service import Frame, Service
 from magsphere.service_config import ServiceConfig, ServiceSection, VizSection
 from magsphere.viz_sink import RerunSink, per_vehicle_path
-from online.types import AccelSample, MagSample
 
 
 def test_fleet_service_saves_one_view_per_vehicle(tmp_path):

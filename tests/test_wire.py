@@ -12,9 +12,8 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-
-from online.record import to_record
-from online.types import (
+from magsphere.online.record import to_record
+from magsphere.online.types import (
     AccelSample,
     Calibration,
     CalibrationError,
@@ -26,8 +25,8 @@ from online.types import (
     MagSample,
     SeedModel,
 )
-from transport import wire
-from transport.wire import (
+from magsphere.transport import wire
+from magsphere.transport.wire import (
     ENCODING_JSON,
     FRAME_SIZES,
     MAX_PAYLOAD,

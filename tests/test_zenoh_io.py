@@ -22,9 +22,7 @@ import time
 import psutil
 import pytest
 import zenoh
-from testkit import wait_until
-
-from transport.zenoh_io import (
+from magsphere.transport.zenoh_io import (
     DEFAULT_LISTEN,
     FLEET,
     TransportError,
@@ -34,6 +32,7 @@ from transport.zenoh_io import (
     make_config,
     vehicle_from_key,
 )
+from testkit import wait_until
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 RAW = "vehicle/{vehicle}/mag/raw"
@@ -187,7 +186,7 @@ def test_valid_endpoints_and_non_loopback_listen_only_warns(caplog):
         connect=("udp/127.0.0.1:7450", "tcp/router.example:7447"),
     )
     assert not [r for r in caplog.records if r.levelno >= logging.WARNING]
-    with caplog.at_level(logging.WARNING, logger="transport.zenoh_io"):
+    with caplog.at_level(logging.WARNING, logger="magsphere.transport.zenoh_io"):
         ZenohSettings(listen=("tcp/192.0.2.10:7447",))  # TEST-NET, never opened here
     assert any("not a loopback address" in r.getMessage() for r in caplog.records)
 
@@ -332,7 +331,8 @@ def test_callback_exception_is_counted_and_later_samples_arrive(caplog):
             raise ValueError("bad sample")
         good(key, payload, encoding, attachment)
 
-    with _pair(17412) as (a, b), caplog.at_level(logging.ERROR, logger="transport.zenoh_io"):
+    with _pair(17412) as (a, b), caplog.at_level(logging.ERROR,
+                                                  logger="magsphere.transport.zenoh_io"):
         sub = a.subscribe("vehicle/demo/mag/raw", callback)
         pub = b.publisher("vehicle/demo/mag/raw", "text/plain", reliable_block=True)
         assert pub.wait_matching(3.0)
@@ -505,7 +505,7 @@ def test_sockets_are_tcp_loopback_only_and_no_udp():
 
 CHILD = """
 import sys, time
-from transport.zenoh_io import ZenohLink, ZenohSettings
+from magsphere.transport.zenoh_io import ZenohLink, ZenohSettings
 port, n = int(sys.argv[1]), int(sys.argv[2])
 t0 = time.perf_counter()
 with ZenohLink(ZenohSettings(listen=(), connect=(f"tcp/127.0.0.1:{port}",))) as link:

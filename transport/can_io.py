@@ -40,6 +40,7 @@ absolute value is not reliable, their spacing is.
 
 from __future__ import annotations
 
+import importlib.resources
 import logging
 import math
 import os
@@ -53,8 +54,7 @@ from typing import Any
 import can
 import cantools
 from cantools.database.can import Message as DbcMessage
-
-from online.types import AccelSample, GyroSample, HeadingOutput, InvalidSample, MagSample
+from magsphere.online.types import AccelSample, GyroSample, HeadingOutput, InvalidSample, MagSample
 
 __all__ = [
     "DEFAULT_DBC_PATH",
@@ -82,7 +82,9 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 #: The DBC shipped with the project.
-DEFAULT_DBC_PATH = Path(__file__).resolve().parents[1] / "configs" / "magsphere.dbc"
+#: The shipped DBC (package data of ``magsphere.configs``; a file on disk in any
+#: regular or editable install).
+DEFAULT_DBC_PATH = Path(str(importlib.resources.files("magsphere.configs") / "magsphere.dbc"))
 
 #: An input sample decoded from a frame.
 Sample = MagSample | AccelSample | GyroSample

@@ -28,10 +28,9 @@ import struct
 from typing import Any
 
 import orjson
-
-from online.record import FORMAT as CALIBRATION_FORMAT
-from online.record import from_record, to_record
-from online.types import (
+from magsphere.online.record import FORMAT as CALIBRATION_FORMAT
+from magsphere.online.record import from_record, to_record
+from magsphere.online.types import (
     AccelSample,
     Calibration,
     GyroSample,

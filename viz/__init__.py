@@ -17,10 +17,10 @@ from typing import Any
 __all__ = ["EstimatorView", "VizSettings", "write_report", "write_report_dir"]
 
 _LAZY = {
-    "EstimatorView": "viz.rerun_view",
-    "VizSettings": "viz.settings",
-    "write_report": "viz.report",
-    "write_report_dir": "viz.report",
+    "EstimatorView": "magsphere.viz.rerun_view",
+    "VizSettings": "magsphere.viz.settings",
+    "write_report": "magsphere.viz.report",
+    "write_report_dir": "magsphere.viz.report",
 }
 
 

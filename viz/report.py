@@ -31,11 +31,10 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+from magsphere.online.coverage import COARSE_BANDS, COARSE_SECTORS, N_COARSE, cell_index
+from magsphere.online.types import Calibration, Ellipsoid
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
-
-from online.coverage import COARSE_BANDS, COARSE_SECTORS, N_COARSE, cell_index
-from online.types import Calibration, Ellipsoid
 
 __all__ = ["coverage_counts", "write_report", "write_report_dir"]
 

@@ -52,10 +52,9 @@ from pathlib import Path
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
+from magsphere.online.estimator import OnlineCalibrator
+from magsphere.online.types import Calibration, Ellipsoid, EstimatorState, FitModel, Reason
 from scipy.spatial.transform import Rotation
-
-from online.estimator import OnlineCalibrator
-from online.types import Calibration, Ellipsoid, EstimatorState, FitModel, Reason
 
 from .settings import VizSettings
 

@@ -9,10 +9,9 @@ convention, field strength F).
 from __future__ import annotations
 
 import numpy as np
-
-from online.batch import fit_batch
-from online.extraction import calibration_from_ellipsoid
-from online.types import CalibrationError, FitQuality
+from magsphere.online.batch import fit_batch
+from magsphere.online.extraction import calibration_from_ellipsoid
+from magsphere.online.types import CalibrationError, FitQuality
 
 from . import CalibrationFailed, as_points
 

@@ -14,8 +14,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
-
-from online import EstimatorConfig, OnlineCalibrator
+from magsphere.online import EstimatorConfig, OnlineCalibrator
 
 from . import CalibrationFailed
 

@@ -10,9 +10,8 @@ scale-factor and non-orthogonality error of the sensor stays in the heading.
 from __future__ import annotations
 
 import numpy as np
-
-from online.batch import fit_sphere
-from online.types import CalibrationError
+from magsphere.online.batch import fit_sphere
+from magsphere.online.types import CalibrationError
 
 from . import CalibrationFailed, as_points
 

@@ -38,10 +38,9 @@ import warnings
 from dataclasses import dataclass
 
 import numpy as np
+from magsphere.online.seed_model import PAPER_MODEL, PAPER_OFFSET_V, k_matrix, n_matrix
+from magsphere.online.types import SeedModel
 from scipy.spatial.transform import Rotation
-
-from online.seed_model import PAPER_MODEL, PAPER_OFFSET_V, k_matrix, n_matrix
-from online.types import SeedModel
 
 __all__ = [
     "GRAVITY",

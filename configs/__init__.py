@@ -1,0 +1,1 @@
+"""Package data: the DBC and the config templates (read with importlib.resources)."""
