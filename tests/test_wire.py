@@ -147,16 +147,22 @@ def raises_wire(fn, *args, match: str | None = None) -> WireError:
 # module hygiene
 
 
+def _root(module: str) -> str:
+    """The top-level package, or the subpackage for magsphere's (magsphere.online)."""
+    parts = module.split(".")
+    return ".".join(parts[:2]) if parts[0] == "magsphere" else parts[0]
+
+
 def test_wire_imports_only_stdlib_numpy_orjson_and_online():
     src = pathlib.Path(wire.__file__).read_text()
     roots = set()
     for node in ast.walk(ast.parse(src)):
         if isinstance(node, ast.Import):
-            roots |= {a.name.split(".")[0] for a in node.names}
+            roots |= {_root(a.name) for a in node.names}
         elif isinstance(node, ast.ImportFrom) and node.module:
-            roots.add(node.module.split(".")[0])
+            roots.add(_root(node.module))
     allowed = {"__future__", "enum", "json", "math", "numbers", "operator", "struct", "typing",
-               "numpy", "orjson", "online"}
+               "numpy", "orjson", "magsphere.online"}
     assert roots <= allowed, roots - allowed  # in particular no pickle, zenoh or can
     calls = {n.func.id for n in ast.walk(ast.parse(src))
              if isinstance(n, ast.Call) and isinstance(n.func, ast.Name)}
