@@ -315,6 +315,75 @@ class VizSection:
 
 
 @dataclass(frozen=True)
+class Ros2Section:
+    """``[ros2]``: the service as a ROS 2 node on rmw_zenoh's wire protocol (docs/ros2.md).
+
+    The node's Zenoh session is the one ``[zenoh]`` describes (rmw_zenoh's default
+    topology: ``mode = "peer"``, ``connect = ["tcp/127.0.0.1:7447"]``, the router of
+    the ROS 2 graph); multicast scouting and gossip stay off. Topics relative to
+    ``namespace`` unless they start with "/".
+    """
+
+    #: Be a ROS 2 node (``magsphere run --ros2``): ROS 2 topics in and out instead
+    #: of the native ``vehicle/ID/...`` keys.
+    enabled: bool = False
+    #: ROS_DOMAIN_ID: the first chunk of every key, in [0, 232].
+    domain_id: int = 0
+    #: Node namespace ("" = the root namespace "/").
+    namespace: str = ""
+    node_name: str = "magsphere"
+    #: In: sensor_msgs/msg/MagneticField, raw field in tesla, body FLU.
+    mag_topic: str = "imu/mag"
+    #: In: sensor_msgs/msg/Imu (linear_acceleration m/s^2 and angular_velocity rad/s,
+    #: body FLU; orientation ignored).
+    imu_topic: str = "imu/data_raw"
+    #: Out: sensor_msgs/msg/MagneticField, compensated field in tesla with covariance.
+    calibrated_topic: str = "imu/mag_calibrated"
+    #: Out: sensor_msgs/msg/Imu carrying only the heading as an ENU yaw quaternion
+    #: and its variance (angular velocity and acceleration marked absent).
+    heading_topic: str = "imu/heading"
+    #: Out: diagnostic_msgs/msg/DiagnosticArray, once per service.status_period_s.
+    diagnostics_topic: str = "/diagnostics"
+    #: header.frame_id of the outputs ("" = the frame_id of the raw message answered).
+    frame_id: str = ""
+    #: QoS of the subscriptions (in the liveliness tokens; Zenoh delivers either way):
+    #: "best_effort" like the sensor-data profile, or "reliable"; keep-last depth.
+    input_reliability: str = "best_effort"
+    input_depth: int = 5
+    #: QoS of the publishers: "reliable" (Zenoh reliable, congestion drop) or
+    #: "best_effort"; keep-last depth.
+    output_reliability: str = "reliable"
+    output_depth: int = 10
+
+    def __post_init__(self) -> None:
+        from magsphere.transport import ros2
+
+        if not 0 <= self.domain_id <= 232:
+            raise ConfigError(f"ros2.domain_id: must be in [0, 232], got {self.domain_id!r}")
+        try:
+            ros2.normalize_namespace(self.namespace)
+            ros2.check_node_name(self.node_name)
+            for name in ("mag_topic", "imu_topic", "calibrated_topic", "heading_topic",
+                         "diagnostics_topic"):
+                try:
+                    ros2.resolve_topic(self.namespace, getattr(self, name))
+                except ros2.Ros2Error as exc:
+                    raise ros2.Ros2Error(f"{name}: {exc}") from None
+            ros2.qos_from_names(self.input_reliability, self.input_depth)
+            ros2.qos_from_names(self.output_reliability, self.output_depth)
+        except ros2.Ros2Error as exc:
+            raise ConfigError(f"ros2: {exc}") from None
+        if self.frame_id and any(c in self.frame_id for c in " \t\n"):
+            raise ConfigError(f"ros2.frame_id: no white space, got {self.frame_id!r}")
+
+    def topic(self, name: str) -> str:
+        """Fully qualified name of one of the *_topic settings."""
+        from magsphere.transport import ros2
+
+        return ros2.resolve_topic(self.namespace, getattr(self, name))
+
+
+@dataclass(frozen=True)
 class ServiceConfig:
     """The whole configuration of ``magsphere run``."""
 
@@ -326,6 +395,7 @@ class ServiceConfig:
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     viz: VizSection = field(default_factory=VizSection)
     checks: ChecksSection = field(default_factory=ChecksSection)
+    ros2: Ros2Section = field(default_factory=Ros2Section)
 
 
 def _one_of(name: str, value: str, allowed: tuple[str, ...]) -> None:
@@ -427,6 +497,7 @@ def apply_flags(
     state_dir: str | None = None,
     encoding: str | None = None,
     field_strength: float | None = None,
+    ros2: bool | None = None,
 ) -> ServiceConfig:
     """Command-line flags over the file (only the flags given)."""
     svc, zen = cfg.service, cfg.zenoh
@@ -449,6 +520,7 @@ def apply_flags(
             cfg,
             service=dataclasses.replace(svc, **svc_changes) if svc_changes else svc,
             zenoh=dataclasses.replace(zen, **zen_changes) if zen_changes else zen,
+            ros2=dataclasses.replace(cfg.ros2, enabled=True) if ros2 else cfg.ros2,
         )
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"command line: {exc}") from None
