@@ -33,6 +33,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--encoding", choices=ENCODINGS, help="of everything published")
     p.add_argument("--field-strength", type=float, metavar="F",
                    help="expected |field| after correction (unit from the config, default uT)")
+    p.add_argument("--ros2", action="store_true", default=None,
+                   help="be a ROS 2 node on rmw_zenoh's wire protocol ([ros2] of the config; "
+                        "docs/ros2.md)")
     p.add_argument("--duration", type=float, metavar="S",
                    help="stop after S seconds (default: run until SIGTERM/SIGINT)")
     p.add_argument("--log-level", default="INFO", help="logging level (default INFO)")
@@ -46,15 +49,21 @@ def main(args: argparse.Namespace) -> int:
     try:
         cfg = apply_flags(load_service_config(args.config), vehicle=args.vehicle,
                           listen=args.listen, connect=args.connect, state_dir=args.state_dir,
-                          encoding=args.encoding, field_strength=args.field_strength)
+                          encoding=args.encoding, field_strength=args.field_strength,
+                          ros2=args.ros2)
         declination = declination_for(cfg)
     except (ConfigError, ValueError) as exc:
         sys.stderr.write(f"magsphere run: {exc}\n")
         return 2
     sys.setswitchinterval(cfg.service.gil_switch_interval_s)
     service = Service(cfg, declination_deg=declination)
+    transport = "ros2" if cfg.ros2.enabled else cfg.service.transport
     try:
-        if cfg.service.transport == "zenoh":
+        if cfg.ros2.enabled:
+            from magsphere.ros2_frontend import Ros2Frontend
+
+            front = Ros2Frontend(service, cfg)
+        elif cfg.service.transport == "zenoh":
             from magsphere.zenoh_frontend import ZenohFrontend
 
             front = ZenohFrontend(service, cfg)
@@ -71,8 +80,7 @@ def main(args: argparse.Namespace) -> int:
             service.sinks.append(viz_sink)
         front.start()
     except Exception as exc:  # a transport that cannot start: say why, exit 2
-        sys.stderr.write(f"magsphere run: cannot start the {cfg.service.transport} "
-                         f"transport: {exc}\n")
+        sys.stderr.write(f"magsphere run: cannot start the {transport} transport: {exc}\n")
         return 2
 
     def stop(signum, _frame) -> None:
@@ -88,7 +96,7 @@ def main(args: argparse.Namespace) -> int:
             # published and answers gets from the start.
             service.vehicle(cfg.service.vehicle)
         log.info("magsphere running: vehicle %s, transport %s, state in %s",
-                 cfg.service.vehicle, cfg.service.transport, cfg.service.state_dir)
+                 cfg.service.vehicle, transport, cfg.service.state_dir)
         service.run(args.duration)
     finally:
         front.close()

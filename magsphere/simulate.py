@@ -190,6 +190,80 @@ def _publish_zenoh(args: argparse.Namespace, drive: Drive, out=sys.stdout) -> in
     return 0
 
 
+#: ROS time (s) of the simulated drive's first sample in ``--ros2`` (header stamps):
+#: a plausible system time, so the stamps look like those of a live robot.
+ROS2_EPOCH_S = 1_700_000_000.0
+
+
+def _publish_ros2(args: argparse.Namespace, drive: Drive, out=sys.stdout) -> int:
+    """The drive as a ROS 2 node ``magsphere_sim`` on rmw_zenoh's wire protocol:
+    MagneticField (T) on imu/mag and Imu (specific force, and rates with --gyro) on
+    imu/data_raw, body FLU (REP 103), header stamps ROS2_EPOCH_S + t."""
+    from magsphere.ros2_frontend import EPHEMERAL_LISTEN, RMW_ZENOH_ROUTER
+    from magsphere.service_config import Ros2Section
+    from magsphere.transport import ros2
+    from magsphere.transport.ros2_node import Ros2Node
+    from magsphere.transport.zenoh_io import ZenohLink, ZenohSettings
+
+    r = Ros2Section(namespace=args.namespace, domain_id=args.domain_id)
+    listen = tuple(args.listen or (EPHEMERAL_LISTEN,))
+    connect = tuple(args.connect or (() if args.listen else (RMW_ZENOH_ROUTER,)))
+    qos = ros2.qos_from_names("best_effort", 5)  # what sensor drivers use
+    watch = HeadingWatch(drive)
+    rate = drive.rec.rate_hz
+    with ZenohLink(ZenohSettings(mode="peer", listen=listen, connect=connect,
+                                 gossip=True)) as link:
+        node = Ros2Node(link, r.domain_id, r.namespace, "magsphere_sim")
+        mag = node.publisher(r.topic("mag_topic"), ros2.MAGNETIC_FIELD, qos)
+        imu = node.publisher(r.topic("imu_topic"), ros2.IMU, qos)
+        if args.watch:
+            def on_heading(key, payload, att):
+                try:
+                    m = ros2.decode_imu(payload)
+                except ros2.Ros2Error:
+                    watch.bad += 1
+                    return
+                i = int(round((m.stamp_s - ROS2_EPOCH_S) * rate))
+                hdg = ros2.heading_from_yaw_enu(ros2.yaw_from_quaternion(m.orientation))
+                watch.on_heading(HeadingOutput(m.stamp_s, i, hdg, None, None, "accepted", None,
+                                               "uT"))
+
+            node.subscribe(r.topic("heading_topic"), ros2.IMU, qos, on_heading,
+                           lambda reason, detail: None)
+        if not mag.wait_matching(args.wait_s):
+            out.write(f"simulate: no subscriber on {mag.key} after {args.wait_s:g} s "
+                      "(is `magsphere run --ros2` up?)\n")
+            return 3
+        period = 0.0 if args.speed <= 0 else 1.0 / (rate * args.speed)
+        t_start = time.monotonic()
+        absent = ros2.ABSENT_COVARIANCE
+        zero9 = (0.0,) * 9
+        n = len(drive.rec)
+        try:
+            for i in range(n):
+                m, a, g = samples_at(drive, i, ROS2_EPOCH_S)
+                imu.put(ros2.encode_imu(ros2.ImuMsg(
+                    m.t_s, "imu_link", (0.0, 0.0, 0.0, 1.0), absent,
+                    ros2.flu_from_frd(g.gyro) if args.gyro else (0.0, 0.0, 0.0),
+                    zero9 if args.gyro else absent, ros2.flu_from_frd(a.accel), zero9)))
+                f = ros2.flu_from_frd(m.field)  # uT -> T
+                mag.put(ros2.encode_magnetic_field(ros2.MagneticFieldMsg(
+                    m.t_s, "imu_link", (f[0] * 1e-6, f[1] * 1e-6, f[2] * 1e-6), zero9)))
+                if period:
+                    delay = t_start + (i + 1) * period - time.monotonic()
+                    if delay > 0:
+                        time.sleep(delay)
+        except KeyboardInterrupt:
+            out.write("simulate: interrupted\n")
+            return 130
+        time.sleep(0.5)  # let the last headings arrive
+        node.close()
+        if args.watch:
+            return _final(out, watch, n, drive)
+    out.write(f"simulate: published {n} samples as ROS 2 node /magsphere_sim\n")
+    return 0
+
+
 def _line(out, watch: HeadingWatch, upto: int, drive: Drive) -> None:
     state, rms, off, rest = watch.summary(upto, int(drive.rec.rate_hz * 5))
     t = float(drive.rec.t_s[upto - 1])
@@ -256,6 +330,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="subscribe to the heading and print its error against the truth")
     p.add_argument("--wait-s", type=float, default=10.0,
                    help="how long to wait for the service to subscribe")
+    p.add_argument("--ros2", action="store_true",
+                   help="publish as a ROS 2 node on rmw_zenoh's wire protocol: "
+                        "sensor_msgs/MagneticField on imu/mag, sensor_msgs/Imu on imu/data_raw "
+                        "(default connect: the rmw_zenoh router tcp/127.0.0.1:7447)")
+    p.add_argument("--namespace", default="", help="ROS 2 namespace of the topics (--ros2)")
+    p.add_argument("--domain-id", type=int, default=0, help="ROS_DOMAIN_ID (--ros2)")
     p.add_argument("--can-log", metavar="FILE",
                    help="write DBC-encoded CAN frames to this log instead of publishing")
     p.set_defaults(handler=main)
@@ -273,4 +353,6 @@ def main(args: argparse.Namespace) -> int:
                        max_angle)
     if args.can_log:
         return _write_can_log(args, drive)
+    if getattr(args, "ros2", False):
+        return _publish_ros2(args, drive)
     return _publish_zenoh(args, drive)

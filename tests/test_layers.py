@@ -20,7 +20,7 @@ RULES = {
     "online": ({"magsphere.online"}, {"numpy", "scipy", "filterpy"}),
     "sim": ({"magsphere.online", "magsphere.sim"}, {"numpy", "scipy"}),
     "transport": ({"magsphere.online", "magsphere.transport", "magsphere.configs"},
-                  {"numpy", "orjson", "zenoh", "can", "cantools"}),
+                  {"numpy", "orjson", "zenoh", "can", "cantools", "rosbags", "xxhash"}),
     "viz": ({"magsphere.online", "magsphere.viz"},
             {"numpy", "scipy", "rerun", "rerun_cli", "matplotlib"}),
 }

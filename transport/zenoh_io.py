@@ -160,6 +160,12 @@ class ZenohSettings:
         is 500 ms; measured here, a peer whose connect endpoint is down took
         501 ms to open with it and 21 ms with 20 (a reachable one: about 3 ms
         either way). ``None`` keeps the file's value.
+    gossip: gossip scouting (unicast: peers learn each other's locators from the
+        sessions they already have, and connect directly). Off by default, as
+        multicast scouting always is. rmw_zenoh's default topology needs it on: its
+        router does not forward data between peers, it only tells them of each
+        other (docs/ros2.md); measured here, two peers behind a router with gossip
+        off exchanged nothing, with it on (and listening) they did.
     """
 
     mode: str = "peer"
@@ -168,6 +174,7 @@ class ZenohSettings:
     config_file: str | None = None
     connect_timeout_ms: int | None = None
     scouting_delay_ms: int | None = 20
+    gossip: bool = False
 
     def __post_init__(self) -> None:
         # Accept lists (from JSON/TOML configs) but store tuples.
@@ -275,13 +282,15 @@ def make_config(settings: ZenohSettings) -> zenoh.Config:
     if settings.scouting_delay_ms is not None:
         _insert(conf, "scouting/delay", settings.scouting_delay_ms)
 
-    # Last, whatever came before: no multicast scouting, no gossip.
+    # Last, whatever came before: no multicast scouting; gossip only when asked for.
     _insert(conf, "scouting/multicast/enabled", False)
-    _insert(conf, "scouting/gossip/enabled", False)
-    for key in ("scouting/multicast/enabled", "scouting/gossip/enabled"):
+    _insert(conf, "scouting/gossip/enabled", bool(settings.gossip))
+    want = {"scouting/multicast/enabled": "false",
+            "scouting/gossip/enabled": "true" if settings.gossip else "false"}
+    for key, value in want.items():
         got = conf.get_json(key)
-        if got != "false":
-            raise TransportError(f"Zenoh config {key} is {got!r} after forcing it to false")
+        if got != value:
+            raise TransportError(f"Zenoh config {key} is {got!r} after forcing it to {value}")
 
     _check_effective_listen(conf, settings.mode)
     if settings.mode == "client" and conf.get_json("connect/endpoints") in ("[]", "null"):
