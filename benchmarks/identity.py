@@ -13,6 +13,11 @@ identical to the last printed digit.
     python -m benchmarks.identity --write DIR      # fingerprint of this tree
     python -m benchmarks.identity --compare DIR    # exit 1 and the first
                                                    # differing line per file
+    python -m benchmarks.identity --against REV    # fingerprint git revision REV
+                                                   # (in a temporary worktree, a
+                                                   # child process), then compare
+
+REV must contain this script (commit 0d2687b or later).
 """
 
 from __future__ import annotations
@@ -23,6 +28,8 @@ import difflib
 import hashlib
 import io
 import json
+import os
+import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -31,17 +38,18 @@ import numpy as np
 
 from benchmarks import accuracy, convergence
 
-try:  # the fingerprint must run on the tree before and after the package move
+_TREE = Path(__file__).resolve().parents[1]
+if (_TREE / "magsphere" / "simulation.py").exists():  # pragma: no cover - before the move
+    from magsphere import simulation as sim  # type: ignore[no-redef]
+    from online import OnlineCalibrator  # type: ignore[no-redef]
+    from online.record import to_record  # type: ignore[no-redef]
+else:
     from magsphere.online import OnlineCalibrator
     from magsphere.online.record import to_record
 
     from magsphere import sim
-except ImportError:  # pragma: no cover - the tree before the move
-    from magsphere import simulation as sim  # type: ignore[no-redef]
-    from online import OnlineCalibrator  # type: ignore[no-redef]
-    from online.record import to_record  # type: ignore[no-redef]
 
-from magsphere import cli
+from magsphere import cli  # noqa: E402
 
 F_UT = 50.0
 
@@ -106,12 +114,57 @@ def _fingerprint(name: str, rec: sim.Recording, with_accel: bool, tmp: Path) -> 
     return "\n".join(lines) + "\n"
 
 
+#: Run in the child of ``--against``: the installed (editable) magsphere maps its
+#: subpackages to *this* checkout's folders, so the child maps them to the other
+#: tree's folders first.
+_CHILD = """
+import importlib.util, runpy, sys
+tree = sys.argv.pop(1)
+sys.path.insert(0, tree)
+class _Tree:
+    @staticmethod
+    def find_spec(name, path=None, target=None):
+        parts = name.split(".")
+        if len(parts) != 2 or parts[0] != "magsphere":
+            return None
+        folder = tree + "/" + parts[1]
+        init = folder + "/__init__.py"
+        import os
+        if not os.path.exists(init):
+            return None
+        return importlib.util.spec_from_file_location(
+            name, init, submodule_search_locations=[folder])
+sys.meta_path.insert(0, _Tree)
+runpy.run_module("benchmarks.identity", run_name="__main__", alter_sys=True)
+"""
+
+
+def _write_revision(rev: str, out: str) -> None:
+    """Fingerprint git revision ``rev`` into ``out`` (a worktree, a child process)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        tree = str(Path(tmp) / "tree")
+        subprocess.run(["git", "-C", str(_TREE), "worktree", "add", "--detach", "-q", tree,
+                        rev], check=True)
+        try:
+            env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+            subprocess.run([sys.executable, "-c", _CHILD, tree, "--write", out], cwd=tree,
+                           env=env, check=True, stdout=subprocess.DEVNULL)
+        finally:
+            subprocess.run(["git", "-C", str(_TREE), "worktree", "remove", "--force", tree],
+                           check=False)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     g = ap.add_mutually_exclusive_group(required=True)
     g.add_argument("--write", metavar="DIR", help="write this tree's fingerprint to DIR")
     g.add_argument("--compare", metavar="DIR", help="compare this tree against DIR")
+    g.add_argument("--against", metavar="REV", help="compare this tree against git REV")
     args = ap.parse_args(argv)
+    if args.against:
+        ref_dir = tempfile.mkdtemp(prefix="identity-")
+        _write_revision(args.against, ref_dir)
+        args.compare = ref_dir
     differ = 0
     cases = _cases()
     with tempfile.TemporaryDirectory() as tmp:
