@@ -261,7 +261,8 @@ def test_router_topology_simulator_in_heading_out_decoded_by_the_sdk(tmp_path, m
 
     from benchmarks.ros2 import router
 
-    message_registry.get_registry(str(MSG_DIR))  # the SDK reads the upstream .msg files
+    # the SDK reads the upstream .msg files (it would clone them from GitHub otherwise)
+    monkeypatch.setattr(message_registry, "_registry", MessageRegistry(str(MSG_DIR)))
     _sdk_session_env(monkeypatch)
     n, rate = 2500, 50.0
     drive = simulate.make_drive("figure8+level", n, 1, rate, 0.005, 0.0)
