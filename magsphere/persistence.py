@@ -14,8 +14,15 @@ import os
 import tempfile
 from typing import Any
 
-from magsphere.online.record import from_record, to_record
-from magsphere.online.types import Calibration, CalibrationError
+from magsphere.online.record import (
+    MAX_RECORD_CHARS,
+    RecordError,
+    RecordReason,
+    from_record,
+    parse_record_json,
+    to_record,
+)
+from magsphere.online.types import Calibration
 
 
 class PersistError(OSError):
@@ -71,17 +78,19 @@ def save_calibration(path: str, cal: Calibration) -> None:
 
 
 def load_calibration(path: str) -> Calibration | None:
-    """The stored calibration, None when there is none; CalibrationError when unusable."""
+    """The stored calibration, None when there is none; RecordError when unusable.
+
+    RecordError (a CalibrationError) is the only error: an unreadable, oversized,
+    hostile or meaningless file is refused with its reason, never a crash.
+    """
     try:
         with open(path, encoding="utf-8") as fh:
-            rec = json.load(fh)
+            text = fh.read(MAX_RECORD_CHARS + 1)  # bounded: a huge file is not read whole
     except FileNotFoundError:
         return None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise CalibrationError(f"{path}: cannot read: {exc}") from None
-    except json.JSONDecodeError as exc:
-        raise CalibrationError(f"{path}: not valid JSON: {exc}") from None
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise RecordError(RecordReason.UNREADABLE, f"{path}: cannot read: {exc}") from None
     try:
-        return from_record(rec)
-    except (CalibrationError, TypeError, ValueError) as exc:
-        raise CalibrationError(f"{path}: not a usable calibration: {exc}") from None
+        return from_record(parse_record_json(text))
+    except RecordError as exc:
+        raise RecordError(exc.reason, f"{path}: not a usable calibration: {exc}") from None

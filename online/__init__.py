@@ -6,7 +6,7 @@ Pure computation (numpy/scipy): no I/O, no clocks, no transport, no viz.
 from .config import ConfigError, EstimatorConfig
 from .estimator import Decision, EstimatorStatus, OnlineCalibrator
 from .extraction import calibration_from_ellipsoid
-from .record import from_record, to_record
+from .record import RecordError, RecordReason, from_record, record_from_json, to_record
 from .types import (
     AccelSample,
     Calibration,
@@ -41,8 +41,11 @@ __all__ = [
     "MagSample",
     "OnlineCalibrator",
     "Reason",
+    "RecordError",
+    "RecordReason",
     "SeedModel",
     "calibration_from_ellipsoid",
     "from_record",
+    "record_from_json",
     "to_record",
 ]
