@@ -230,7 +230,18 @@ def _enc_units(value: Any, ctx: str) -> str:
         value = value.value
     if not isinstance(value, str) or not value:
         raise WireError(f"{ctx}: units must be a non-empty string, got {_short(value)}")
-    return str.__str__(value)
+    return _text(str.__str__(value))
+
+
+def _text(value: str) -> str:
+    """``value`` as Unicode text: a lone surrogate (from a non-UTF-8 command line or
+    file) is written as its visible escape ``\\udXXX`` rather than failing the
+    output it labels."""
+    try:
+        value.encode("utf-8")
+    except UnicodeEncodeError:
+        return value.encode("utf-8", "backslashreplace").decode("ascii", "backslashreplace")
+    return value
 
 
 def _enc_vec(value: Any, ctx: str, name: str, f32: bool) -> tuple[float, float, float]:
@@ -734,20 +745,26 @@ def _heading_json_fast(out: HeadingOutput) -> bytes | None:
     """The common case of :func:`heading_to_json` through orjson, or None (strict path)."""
     if not _heading_fast_ok(out):
         return None
-    return orjson.dumps({
-        "t": out.t_s, "seq": out.seq, "heading_deg": out.heading_deg,
-        "true_heading_deg": out.true_heading_deg, "uncertainty_deg": out.uncertainty_deg,
-        "state": out.state, "field": out.field, "units": out.units,
-        "level_assumed": out.level_assumed,
-    })
+    try:
+        return orjson.dumps({
+            "t": out.t_s, "seq": out.seq, "heading_deg": out.heading_deg,
+            "true_heading_deg": out.true_heading_deg, "uncertainty_deg": out.uncertainty_deg,
+            "state": out.state, "field": out.field, "units": out.units,
+            "level_assumed": out.level_assumed,
+        })
+    except orjson.JSONEncodeError:  # units not UTF-8-encodable: the strict path escapes it
+        return None
 
 
 def compensated_to_json(out: HeadingOutput) -> bytes:
     """Compensated-field JSON form: ``{"t", "seq", "field": [cx, cy, cz] | null,
     "units", "state"}`` (the field in ``units``, body frame FRD)."""
     if _fast_common(out):
-        return orjson.dumps({"t": out.t_s, "seq": out.seq, "field": out.field,
-                             "units": out.units, "state": out.state})
+        try:
+            return orjson.dumps({"t": out.t_s, "seq": out.seq, "field": out.field,
+                                 "units": out.units, "state": out.state})
+        except orjson.JSONEncodeError:  # see _heading_json_fast
+            pass
     ctx = "compensated_to_json"
     _check_type(out, HeadingOutput, ctx)
     return _dumps({
@@ -808,6 +825,8 @@ def heading_from_json(data: bytes | str) -> HeadingOutput:
     units = _key(obj, "units", ctx)
     if not isinstance(units, str) or not units:
         raise WireError(f"{ctx}: units must be a non-empty string, got {_json_type(units)}")
+    if _text(units) is not units:
+        raise WireError(f"{ctx}: units is not Unicode text (a lone surrogate)")
     level = obj.get("level_assumed", True)
     if not isinstance(level, bool):
         raise WireError(f"{ctx}: level_assumed must be true or false, got {_json_type(level)}")
