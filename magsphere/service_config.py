@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from magsphere import vehicle_id
 from magsphere.online.config import ConfigError, EstimatorConfig
 from magsphere.online.heading_filter import HeadingFilterConfig
 from magsphere.settings import estimator_config_from_table, unknown_key
@@ -83,11 +84,10 @@ class ServiceSection:
     estimator_backlog: int = 50_000
 
     def __post_init__(self) -> None:
-        bad = any(c in self.vehicle for c in "/?#$ ") or (
-            "*" in self.vehicle and self.vehicle != "*"
-        )
-        if not self.vehicle or bad:
-            raise ConfigError(f"service.vehicle: not a usable vehicle id: {self.vehicle!r}")
+        why = None if self.vehicle == "*" else vehicle_id.problem(self.vehicle)
+        if why is not None:
+            raise ConfigError(f"service.vehicle: not a usable vehicle id "
+                              f"{vehicle_id.shown(self.vehicle)}: {why} ('*' serves a fleet)")
         _one_of("service.transport", self.transport, TRANSPORTS)
         _one_of("service.encoding", self.encoding, ENCODINGS)
         _one_of("service.convention", self.convention, ("symmetric", "seed"))

@@ -21,6 +21,7 @@ import os
 import time
 from dataclasses import dataclass
 
+from magsphere import vehicle_id
 from magsphere.online.config import EstimatorConfig
 from magsphere.online.estimator import OnlineCalibrator
 from magsphere.online.heading import magnetic_heading_deg_scalar, true_heading_deg_scalar
@@ -135,8 +136,7 @@ class VehiclePipeline:
         d = self.settings.state_dir
         if d is None:
             return None
-        safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in self.settings.vehicle)
-        return os.path.join(d, f"{safe}.calibration.json")
+        return os.path.join(d, vehicle_id.state_file_name(self.settings.vehicle))
 
     def _load(self) -> Calibration | None:
         path = self.state_path

@@ -6,6 +6,7 @@ import logging
 import threading
 import time
 
+from magsphere import vehicle_id
 from magsphere.online.types import Calibration, HeadingOutput
 from magsphere.service import Frame, Service
 from magsphere.service_config import ServiceConfig
@@ -23,6 +24,8 @@ MATCHING_RECHECK_S = 0.5
 
 
 _HEADING_BINARY = wire.binary_encoding("heading")
+#: Cached in place of a vehicle id from a key that breaks the id rule (vehicle_id).
+_REFUSED_ID = "\0refused"
 
 
 def zenoh_settings(cfg: ServiceConfig) -> ZenohSettings:
@@ -86,13 +89,18 @@ class ZenohFrontend:
                 vid = vehicles.get(key, "")
                 if vid == "":
                     vid = vehicle_from_key(key, template)
+                    if vid is not None and not vehicle_id.is_valid(vid):
+                        vid = _REFUSED_ID  # refused before it reaches a file, key or log line
                     if len(vehicles) >= limit:
                         vehicles.clear()
                     vehicles[key] = vid
             else:
                 vid = vehicle
             if vid is None:
-                drop("bad_key", key)
+                drop("bad_key", vehicle_id.shown(key))
+                return
+            if vid is _REFUSED_ID:
+                drop("bad_vehicle_id", vehicle_id.shown(key))
                 return
             submit(Frame(kind, vid, payload, encoding, time.monotonic_ns()))
 
