@@ -3,8 +3,10 @@
 Uses NOAA's ``wmm-calculator`` package (module ``wmm``, built on ``geomaglib``),
 which ships the WMM2025 coefficients (epoch 2025.0, valid 2025.0 to 2030.0).
 
-The model's 5-year life span is enforced: a date outside it raises ValueError
-rather than returning an extrapolation. Positions are geodetic (WGS 84); the
+The model's 5-year life span is enforced: a date outside it raises GeomagError
+(reason ``outside_life_span``) rather than returning an extrapolation; the service
+then publishes no true heading and says why, but never stops (magnetic heading
+needs no model). Positions are geodetic (WGS 84); the
 altitude is the height above the WGS 84 ellipsoid in metres (not above mean sea
 level; the two differ by the geoid height, up to about 100 m, which changes the
 declination by far less than the model's own uncertainty).
@@ -14,6 +16,7 @@ from __future__ import annotations
 
 import calendar
 import datetime
+import enum
 import functools
 import math
 import warnings
@@ -25,6 +28,8 @@ __all__ = [
     "BLACKOUT_H_UT",
     "CAUTION_H_UT",
     "GeoField",
+    "GeomagError",
+    "GeomagReason",
     "field_at",
     "model_life_span",
 ]
@@ -36,6 +41,21 @@ ALT_MAX_M = 850_000.0
 #: blackout zone (2000 nT) and the caution zone (6000 nT) around the magnetic poles.
 BLACKOUT_H_UT = 2.0
 CAUTION_H_UT = 6.0
+
+
+class GeomagReason(enum.StrEnum):
+    """Why the model gave no field (the reason a true heading is absent)."""
+
+    BAD_INPUT = "bad_input"                  # a coordinate not finite or out of range
+    OUTSIDE_LIFE_SPAN = "outside_life_span"  # the date is outside the model's validity
+
+
+class GeomagError(ValueError):
+    """The World Magnetic Model cannot answer; ``reason`` is a :class:`GeomagReason`."""
+
+    def __init__(self, reason: GeomagReason, message: str) -> None:
+        super().__init__(message)
+        self.reason = reason
 
 
 @dataclass(frozen=True)
@@ -110,9 +130,10 @@ def field_at(lat_deg: float, lon_deg: float, alt_m: float, when: datetime.date) 
 
     Raises
     ------
-    ValueError
-        A coordinate that is not finite or out of range, or a date outside the
-        model's life span (WMM2025: 2025-01-01 to 2029-12-31).
+    GeomagError (a ValueError)
+        A coordinate that is not finite or out of range (``bad_input``), or a date
+        outside the model's life span (``outside_life_span``; WMM2025: 2025-01-01
+        to 2029-12-31).
     """
     for name, value in (("lat_deg", lat_deg), ("lon_deg", lon_deg), ("alt_m", alt_m)):
         try:
@@ -120,21 +141,25 @@ def field_at(lat_deg: float, lon_deg: float, alt_m: float, when: datetime.date) 
         except (TypeError, ValueError):
             ok = False
         if not ok:
-            raise ValueError(f"{name} must be a finite number, got {value!r}")
+            raise GeomagError(GeomagReason.BAD_INPUT,
+                              f"{name} must be a finite number, got {value!r}")
     lat, lon, alt = float(lat_deg), float(lon_deg), float(alt_m)
     if not -90.0 <= lat <= 90.0:
-        raise ValueError(f"latitude {lat} deg is outside -90 to 90")
+        raise GeomagError(GeomagReason.BAD_INPUT, f"latitude {lat} deg is outside -90 to 90")
     if not -180.0 <= lon <= 360.0:
-        raise ValueError(f"longitude {lon} deg is outside -180 to 360")
+        raise GeomagError(GeomagReason.BAD_INPUT,
+                          f"longitude {lon} deg is outside -180 to 360")
     if not ALT_MIN_M <= alt <= ALT_MAX_M:
-        raise ValueError(
+        raise GeomagError(
+            GeomagReason.BAD_INPUT,
             f"altitude {alt} m is outside the World Magnetic Model's range "
             f"{ALT_MIN_M:g} to {ALT_MAX_M:g} m above the WGS 84 ellipsoid"
         )
     year = _decimal_year(when)
     first, end, name = model_life_span()
     if not first <= year < end:
-        raise ValueError(
+        raise GeomagError(
+            GeomagReason.OUTSIDE_LIFE_SPAN,
             f"date {when.isoformat()} is outside the life span of {name} "
             f"({first:g} to {end:g}, end excluded); a newer wmm-calculator is needed"
         )

@@ -8,10 +8,14 @@ never a torn one.
 
 from __future__ import annotations
 
+import fcntl
 import json
+import logging
 import math
 import os
+import stat
 import tempfile
+import time
 from typing import Any
 
 from magsphere.online.record import (
@@ -24,6 +28,16 @@ from magsphere.online.record import (
 )
 from magsphere.online.types import Calibration
 
+log = logging.getLogger(__name__)
+
+#: Name pattern of the temporary files of write_text_atomic (prefix, suffix).
+TMP_PREFIX, TMP_SUFFIX = ".magsphere-", ".tmp"
+#: A writer holds an exclusive flock on its temporary file until it is renamed, so
+#: a file whose lock can be taken has no writer left (kill -9 releases the lock).
+#: Files younger than this (s, modification time) are left alone all the same: the
+#: lock is taken a few microseconds after the file is created.
+TMP_ORPHAN_AGE_S = 1.0
+
 
 class PersistError(OSError):
     """The record could not be written (disk full, read-only folder, ...)."""
@@ -32,8 +46,9 @@ class PersistError(OSError):
 def write_text_atomic(path: str, text: str, *, durable: bool = True) -> None:
     """Replace ``path`` with ``text`` atomically (fsync'ed when ``durable``)."""
     folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix=".magsphere-", suffix=".tmp", dir=folder)
+    fd, tmp = tempfile.mkstemp(prefix=TMP_PREFIX, suffix=TMP_SUFFIX, dir=folder)
     try:
+        fcntl.flock(fd, fcntl.LOCK_EX)  # "a writer is alive" for sweep_temp_files
         with os.fdopen(fd, "w", encoding="utf-8") as fh:
             fh.write(text)
             if durable:
@@ -94,3 +109,45 @@ def load_calibration(path: str) -> Calibration | None:
         return from_record(parse_record_json(text))
     except RecordError as exc:
         raise RecordError(exc.reason, f"{path}: not a usable calibration: {exc}") from None
+
+
+def sweep_temp_files(folder: str, now: float | None = None) -> list[str]:
+    """Remove orphaned ``.magsphere-*.tmp`` files of ``folder`` (not its subfolders).
+
+    Only regular files of our own name pattern whose writer is gone (their flock
+    can be taken) and older than TMP_ORPHAN_AGE_S are removed: never a symlink, a
+    folder, anyone else's file or the file of a live writer (another instance
+    sharing the folder). Returns the names removed; errors are logged, never
+    raised (a sweep must not stop a start).
+    """
+    now = time.time() if now is None else now
+    removed: list[str] = []
+    try:
+        entries = list(os.scandir(folder))
+    except OSError as exc:
+        if not isinstance(exc, FileNotFoundError):
+            log.warning("cannot sweep temporary files in %s: %s", folder, exc)
+        return removed
+    for e in entries:
+        if not (e.name.startswith(TMP_PREFIX) and e.name.endswith(TMP_SUFFIX)):
+            continue
+        try:
+            st = e.stat(follow_symlinks=False)
+            if not stat.S_ISREG(st.st_mode) or now - st.st_mtime < TMP_ORPHAN_AGE_S:
+                continue
+            fd = os.open(e.path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
+            try:
+                try:
+                    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                except BlockingIOError:
+                    continue  # a live writer
+                os.unlink(e.path)
+            finally:
+                os.close(fd)
+        except OSError as exc:
+            log.warning("cannot remove the temporary file %s: %s", e.path, exc)
+            continue
+        removed.append(e.name)
+    if removed:
+        log.info("removed %d orphaned temporary file(s) in %s", len(removed), folder)
+    return removed

@@ -9,7 +9,8 @@ import sys
 import threading
 
 from magsphere.online.config import ConfigError
-from magsphere.service import Service, declination_for
+from magsphere.persistence import sweep_temp_files
+from magsphere.service import Service, declination_and_reason
 from magsphere.service_config import ENCODINGS, apply_flags, load_service_config
 
 log = logging.getLogger("magsphere.run")
@@ -47,12 +48,15 @@ def main(args: argparse.Namespace) -> int:
         cfg = apply_flags(load_service_config(args.config), vehicle=args.vehicle,
                           listen=args.listen, connect=args.connect, state_dir=args.state_dir,
                           encoding=args.encoding, field_strength=args.field_strength)
-        declination = declination_for(cfg)
+        declination, true_heading_reason = declination_and_reason(cfg)
     except (ConfigError, ValueError) as exc:
         sys.stderr.write(f"magsphere run: {exc}\n")
         return 2
     sys.setswitchinterval(cfg.service.gil_switch_interval_s)
+    if cfg.service.state_dir:  # orphans of a writer killed mid-write (kill -9)
+        sweep_temp_files(cfg.service.state_dir)
     service = Service(cfg, declination_deg=declination)
+    service.true_heading_reason = true_heading_reason
     try:
         if cfg.service.transport == "zenoh":
             from magsphere.zenoh_frontend import ZenohFrontend

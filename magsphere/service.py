@@ -128,6 +128,8 @@ class Service:
         self.cfg = cfg
         self.sinks: list[Sink] = list(sinks or [])
         self.declination_deg = declination_deg
+        #: Why no true heading is published (None when one is): see declination_and_reason.
+        self.true_heading_reason: str | None = None
         self.vehicles: dict[str, VehiclePipeline] = {}
         # SimpleQueue (C, no Condition objects: a put/get pair costs 0.1 us, not 1.3 us);
         # the bound is kept by submit().
@@ -446,6 +448,7 @@ class Service:
             "mag_hold_timeouts": self.counters["mag_hold_timeouts"],
             "mag_waiting": sum(len(h) for h in list(self._held.values())),
             "rate_hz": received / up if up > 0 else 0.0,
+            "true_heading_reason": self.true_heading_reason,
             # raw samples answered but not used for estimation (the estimator thread's
             # backlog was full), and those waiting for it now
             "estimator_behind": self.estimator_thread.behind if self.estimator_thread else 0,
@@ -568,14 +571,30 @@ def _safe(fn, *args) -> None:
 
 def declination_for(cfg: ServiceConfig) -> float | None:
     """Declination (deg, east positive) from the World Magnetic Model, or None."""
+    return declination_and_reason(cfg)[0]
+
+
+def declination_and_reason(cfg: ServiceConfig) -> tuple[float | None, str | None]:
+    """(declination deg east positive, None), or (None, why there is no true heading).
+
+    The model's end of life never stops the service: the magnetic heading goes on,
+    ``true_heading_deg`` is null and the status says ``outside_life_span``. Bad
+    coordinates are refused by the config before this is called.
+    """
     loc = cfg.location
     if not loc.configured:
-        return None
-    from magsphere.geomag import field_at
+        return None, "no_location"
+    from magsphere.geomag import GeomagError, GeomagReason, field_at
 
-    g = field_at(loc.latitude_deg, loc.longitude_deg, loc.altitude_m, loc.when())
+    try:
+        g = field_at(loc.latitude_deg, loc.longitude_deg, loc.altitude_m, loc.when())
+    except GeomagError as exc:
+        if exc.reason is not GeomagReason.OUTSIDE_LIFE_SPAN:
+            raise
+        log.warning("no true heading: %s (the magnetic heading goes on)", exc)
+        return None, exc.reason.value
     if not math.isfinite(g.declination_deg):
-        return None
+        return None, "no_declination"
     log.info("declination %.2f deg at %.4f, %.4f (%s)", g.declination_deg, loc.latitude_deg,
              loc.longitude_deg, g.model)
-    return g.declination_deg
+    return g.declination_deg, None
