@@ -182,6 +182,9 @@ class ZenohSection:
     config_file: str = ""
     #: Client mode: how long to try the router at start (ms).
     connect_timeout_ms: int = 2000
+    #: Listening on a non-loopback address needs authentication in config_file
+    #: (user/password or mutual TLS); true starts without it all the same.
+    allow_unauthenticated_remote: bool = False
     #: Subscribe to the accelerometer stream (the gyro stream is subscribed to
     #: when service.gyro_fusion is true).
     accel: bool = True

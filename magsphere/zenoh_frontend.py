@@ -36,6 +36,7 @@ def zenoh_settings(cfg: ServiceConfig) -> ZenohSettings:
         connect=tuple(z.connect),
         config_file=z.config_file or None,
         connect_timeout_ms=z.connect_timeout_ms if z.mode == "client" else None,
+        allow_unauthenticated_remote=z.allow_unauthenticated_remote,
     )
 
 

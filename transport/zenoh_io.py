@@ -156,6 +156,12 @@ class ZenohSettings:
         forced off whatever the file says.
     connect_timeout_ms: client mode only: how long ``open`` keeps trying the
         connect endpoints before it fails (Zenoh's default is 0: fail at once).
+    allow_unauthenticated_remote: a peer listening on a non-loopback address
+        (``tcp/0.0.0.0:7447``, a LAN address) must authenticate the sessions it
+        admits (user/password ``transport/auth/usrpwd/dictionary_file``, or TLS
+        endpoints with ``transport/link/tls/enable_mtls``); otherwise ``make_config``
+        refuses, unless this is True (anyone who reaches the port may then
+        publish raw frames and read every output).
     scouting_delay_ms: how long ``open`` may wait for scouting. Zenoh's default
         is 500 ms; measured here, a peer whose connect endpoint is down took
         501 ms to open with it and 21 ms with 20 (a reachable one: about 3 ms
@@ -168,6 +174,7 @@ class ZenohSettings:
     config_file: str | None = None
     connect_timeout_ms: int | None = None
     scouting_delay_ms: int | None = 20
+    allow_unauthenticated_remote: bool = False
 
     def __post_init__(self) -> None:
         # Accept lists (from JSON/TOML configs) but store tuples.
@@ -283,7 +290,7 @@ def make_config(settings: ZenohSettings) -> zenoh.Config:
         if got != "false":
             raise TransportError(f"Zenoh config {key} is {got!r} after forcing it to false")
 
-    _check_effective_listen(conf, settings.mode)
+    _check_effective_listen(conf, settings.mode, settings.allow_unauthenticated_remote)
     if settings.mode == "client" and conf.get_json("connect/endpoints") in ("[]", "null"):
         raise TransportError(
             "Zenoh client mode needs at least one connect endpoint, and neither the settings "
@@ -297,21 +304,49 @@ def _zenoh_default_listen() -> str:
     return zenoh.Config().get_json("listen/endpoints")
 
 
-def _check_effective_listen(conf: zenoh.Config, mode: str) -> None:
-    """Warn when the listen endpoints that will apply are not loopback-only."""
+def _json_at(conf: zenoh.Config, key: str) -> Any:
+    try:
+        return json.loads(conf.get_json(key))
+    except Exception:  # zenoh.ZError: a key this zenoh version does not know
+        return None
+
+
+def _authenticates(conf: zenoh.Config, proto: str) -> bool:
+    """True when a session reaching ``proto`` endpoints must prove who it is."""
+    if _json_at(conf, "transport/auth/usrpwd/dictionary_file"):
+        return True
+    return proto in ("tls", "quic") and _json_at(conf, "transport/link/tls/enable_mtls") is True
+
+
+def _check_effective_listen(conf: zenoh.Config, mode: str,
+                            allow_unauthenticated_remote: bool = False) -> None:
+    """Refuse a non-loopback listener without authentication; warn about the others."""
     raw = json.loads(conf.get_json("listen/endpoints"))
     if isinstance(raw, dict):  # Zenoh's per-mode default {"router": [...], "peer": [...]}
         raw = raw.get(mode, [])
     for ep in raw or []:
         try:
-            _, host, _ = _parse_endpoint(ep, "listen")
+            proto, host, _ = _parse_endpoint(ep, "listen")
         except TransportError:
             log.warning("Zenoh listen endpoint %s (from the config file) is unusual", ep)
             continue
-        if not _is_loopback_host(host):
+        if _is_loopback_host(host):
+            continue
+        if not _authenticates(conf, proto):
+            if not allow_unauthenticated_remote:
+                raise TransportError(
+                    f"Zenoh listen endpoint {ep} is reachable from other machines and no "
+                    "authentication is configured: anyone could publish raw frames and read "
+                    "every output. Listen on loopback (tcp/127.0.0.1:7447), or give a Zenoh "
+                    "config_file with user/password (configs/zenoh-auth.json5) or mutual TLS "
+                    "(configs/zenoh-mtls.json5), or set zenoh.allow_unauthenticated_remote = "
+                    "true to accept the risk"
+                )
+            log.warning("Zenoh listens on %s WITHOUT authentication "
+                        "(allow_unauthenticated_remote = true)", ep)
+        else:
             log.warning(
-                "Zenoh will listen on %s, which is not loopback-only (from the config file?)",
-                ep,
+                "Zenoh will listen on %s, which is not loopback-only (authenticated)", ep,
             )
 
 
