@@ -10,6 +10,7 @@ import threading
 
 from magsphere.online.config import ConfigError
 from magsphere.persistence import sweep_temp_files
+from magsphere.sdnotify import Notifier
 from magsphere.service import Service, declination_and_reason
 from magsphere.service_config import ENCODINGS, apply_flags, load_service_config
 
@@ -79,8 +80,12 @@ def main(args: argparse.Namespace) -> int:
                          f"transport: {exc}\n")
         return 2
 
+    notify = Notifier()  # systemd Type=notify (a no-op outside systemd)
+    service.heartbeat = notify.watchdog_if_due
+
     def stop(signum, _frame) -> None:
         log.info("signal %d: stopping", signum)
+        notify.stopping()  # before the calibrations are persisted
         service.stop_event.set()
 
     if threading.current_thread() is threading.main_thread():
@@ -93,8 +98,10 @@ def main(args: argparse.Namespace) -> int:
             service.vehicle(cfg.service.vehicle)
         log.info("magsphere running: vehicle %s, transport %s, state in %s",
                  cfg.service.vehicle, cfg.service.transport, cfg.service.state_dir)
+        notify.ready(f"serving {cfg.service.vehicle}")
         service.run(args.duration)
     finally:
+        notify.stopping()
         front.close()
         if viz_sink is not None:
             viz_sink.close()
@@ -105,4 +112,5 @@ def main(args: argparse.Namespace) -> int:
             log.info("in-service latency of the last %d headings: p50 %.3f ms, p99 %.3f ms, "
                      "max %.3f ms", st["latency_samples"],
                      st["latency_p50_ms"], st["latency_p99_ms"], st["latency_max_ms"])
+        notify.close()
     return 0

@@ -22,6 +22,7 @@ import queue
 import threading
 import time
 from collections import Counter
+from collections.abc import Callable
 from typing import Any, NamedTuple, Protocol
 
 import numpy as np
@@ -157,6 +158,9 @@ class Service:
         self._expect_accel = cfg.zenoh.accel if cfg.service.transport == "zenoh" else True
         self._t_start = time.monotonic()
         self.stop_event = threading.Event()
+        #: Called from the processing loop at least every 50 ms (run.py: the systemd
+        #: watchdog, magsphere.sdnotify): a stuck loop stops calling it.
+        self.heartbeat: Callable[[], None] | None = None
         self.estimator_thread: EstimatorThread | None = None  # see start_estimator_thread
         # in-service latency (ns) of the last LATENCY_WINDOW headings, a ring
         self._latency_ns = np.zeros(LATENCY_WINDOW, dtype=np.int64)
@@ -479,6 +483,8 @@ class Service:
         fleet's status messages and calibration writes do not stall the frames
         queued behind them (300 vehicles take tens of ms in one go).
         """
+        if self.heartbeat is not None:
+            self.heartbeat()
         now = time.monotonic()
         if now - self._last_status >= self.cfg.service.status_period_s:
             self._last_status = now

@@ -15,6 +15,7 @@ import contextlib
 import dataclasses
 import json
 import math
+import re
 import signal
 import struct
 import subprocess
@@ -983,8 +984,16 @@ def _dataclass_fields(cls) -> set[str]:
 
 def test_example_config_documents_every_option(tmp_path) -> None:
     path = ROOT / "configs" / "service.toml"
-    doc = tomllib.loads(path.read_text())
-    cfg = load_service_config(str(path))  # loads as it stands
+    shipped = load_service_config(str(path))  # loads as it stands ...
+    # ... with its site-specific values (location, field strength) commented out
+    assert not shipped.location.configured and shipped.service.field_strength == 0.0
+    # the documentation check reads those examples too: "# key = value" lines
+    site = re.sub(r"(?m)^# ((?:latitude_deg|longitude_deg|altitude_m|date|field_strength) = )",
+                  r"\1", path.read_text())
+    path = tmp_path / "service-site.toml"
+    path.write_text(site)
+    doc = tomllib.loads(site)
+    cfg = load_service_config(str(path))
     assert isinstance(cfg, ServiceConfig)
     # every table of ServiceConfig, every key of its dataclass (nested: [zenoh.keys])
     hints = typing.get_type_hints(ServiceConfig)
@@ -1003,7 +1012,7 @@ def test_example_config_documents_every_option(tmp_path) -> None:
         if f.name != "estimator":
             check(doc[f.name], hints[f.name], f.name)
     # [estimator] refers to configs/estimator.toml, which documents every key
-    assert "configs/estimator.toml" in path.read_text()
+    assert "configs/estimator.toml" in site
     est = tomllib.loads((ROOT / "configs" / "estimator.toml").read_text())["estimator"]
     assert set(est) == _dataclass_fields(EstimatorConfig)
     # every value is the dataclass default, except the documented examples
@@ -1040,7 +1049,11 @@ def test_systemd_unit() -> None:
         sections[current][key] = value
     assert set(sections) == {"Unit", "Service", "Install"}
     svc = sections["Service"]
-    assert svc["Type"] == "simple"
+    assert svc["Type"] == "notify" and int(svc["WatchdogSec"]) > 0  # magsphere/sdnotify.py
+    for key, want in (("SystemCallFilter", "@system-service"), ("RestrictNamespaces", "yes"),
+                      ("ProtectClock", "yes"), ("ProtectHostname", "yes")):
+        assert svc[key] == want, key
+    assert svc["MemoryMax"].endswith(("M", "G"))
     assert "magsphere run --config /etc/magsphere/service.toml" in svc["ExecStart"]
     assert svc["Restart"] == "on-failure"
     assert svc["StateDirectory"] == "magsphere"
