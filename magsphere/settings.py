@@ -68,7 +68,10 @@ def estimator_config_from_table(table: Any, where: str = ESTIMATOR_TABLE) -> Est
         if key not in types:
             raise unknown_key(where, key, types)
         if types[key] == "float" and isinstance(value, int) and not isinstance(value, bool):
-            value = float(value)
+            try:
+                value = float(value)
+            except OverflowError:  # a 400-digit integer (found by benchmarks.fuzz)
+                raise ConfigError(f"{where}: {key}: number out of range") from None
         values[key] = value
     try:
         return EstimatorConfig(**values)
@@ -109,6 +112,10 @@ def load_estimator_config(path: str | os.PathLike[str]) -> EstimatorConfig:
         raise ConfigError(f"{src}: not valid TOML: {exc}") from None
     except UnicodeDecodeError as exc:
         raise ConfigError(f"{src}: not UTF-8 text ({exc.reason})") from None
+    except RecursionError:  # tomllib recurses per nested array (benchmarks.fuzz)
+        raise ConfigError(f"{src}: not valid TOML: nested too deeply") from None
+    except ValueError as exc:  # e.g. an integer of more than 4300 digits (benchmarks.fuzz)
+        raise ConfigError(f"{src}: not valid TOML: {exc}") from None
     if ESTIMATOR_TABLE not in doc:
         return EstimatorConfig()
     return estimator_config_from_table(doc[ESTIMATOR_TABLE], f"{src}: [{ESTIMATOR_TABLE}]")
