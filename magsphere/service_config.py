@@ -107,7 +107,10 @@ class ServiceSection:
                 raise ConfigError(f"service.{name}: must be >= 1, got {getattr(self, name)!r}")
         for name in ("mount", "imu_mount"):
             m = np.array(getattr(self, name), dtype=float)
-            if m.shape != (3, 3) or not np.allclose(m @ m.T, np.eye(3), atol=1e-6) or (
+            # entries of a rotation lie in [-1, 1]: checked first, so that a huge
+            # entry is refused without overflowing the product (benchmarks.fuzz)
+            if m.shape != (3, 3) or not np.all(np.abs(m) <= 1.0 + 1e-6) or not np.allclose(
+                    m @ m.T, np.eye(3), atol=1e-6) or (
                 abs(np.linalg.det(m) - 1.0) > 1e-6
             ):
                 raise ConfigError(
