@@ -34,13 +34,17 @@ from typing import Any
 import numpy as np
 
 from magsphere import demo, run, simulate
-from magsphere.csvlog import LogChunk, LogFormatError, LogStats, iter_log
+from magsphere.csvlog import LogChunk, LogFormatError, LogStats, parse_columns
 from magsphere.online.config import ConfigError, EstimatorConfig
 from magsphere.online.estimator import Decision, OnlineCalibrator
 from magsphere.online.heading import magnetic_heading_deg_scalar
 from magsphere.online.record import FORMAT, to_record
 from magsphere.online.types import Calibration, CalibrationError, InvalidSample
-from magsphere.persistence import load_calibration, record_json, write_text_atomic
+from magsphere.output_file import OutputError, atomic_output, resolve_output
+from magsphere.persistence import load_calibration, record_json
+from magsphere.progress import Progress
+from magsphere.readers import FORMATS, ReadOptions, open_log
+from magsphere.readers.units import MAG_UNITS, parse_mount
 from magsphere.settings import load_estimator_config
 
 #: Most points a fit report plots (a log is subsampled to this many).
@@ -97,14 +101,31 @@ def _load_config(path: str | None) -> EstimatorConfig:
         raise _UsageError(f"--config: {exc}") from None
 
 
-def _stream_log(path: str) -> tuple[LogStats, Iterator[LogChunk]]:
-    """Open a log for streaming (flat memory); format errors surface here, at once."""
-    stats = LogStats(path)
-    chunks = iter_log(path, stats)
+def _read_options(args: argparse.Namespace) -> ReadOptions:
+    """The reader options of fit / replay (CONVENTIONS.md, "Readers")."""
     try:
+        return ReadOptions(
+            format=args.format, instance=args.instance, topic=args.topic,
+            columns=parse_columns(args.columns) if args.columns else None,
+            units=args.units, scale=args.scale, accel_units=args.accel_units,
+            mount=parse_mount(args.mount) if args.mount else None,
+        )
+    except LogFormatError as exc:
+        raise _UsageError(str(exc)) from None
+
+
+def _stream_log(args: argparse.Namespace) -> tuple[LogStats, Iterator[LogChunk]]:
+    """Open a log for streaming (flat memory); format errors surface here, at once."""
+    path = args.file
+    try:
+        stats, chunks = open_log(path, _read_options(args))
         first = next(chunks)
+    except StopIteration:
+        raise _UsageError(f"cannot read log: {path}: no usable samples") from None
     except (LogFormatError, OSError) as exc:
         raise _UsageError(f"cannot read log: {exc}") from None
+    for note in stats.notes:
+        _err(f"note: {note}")
 
     def all_chunks() -> Iterator[LogChunk]:
         yield first
@@ -131,16 +152,45 @@ def _skipped_text(log: LogStats) -> str:
     if not log.rows_skipped:
         return "0 rows skipped"
     detail = ", ".join(f"{k} {v}" for k, v in log.skipped_by_reason.items())
+    if not log.first_skipped_lines:
+        return f"{log.rows_skipped} records skipped ({detail})"
     lines = ", ".join(map(str, log.first_skipped_lines))
     return f"{log.rows_skipped} rows skipped ({detail}; first at lines {lines})"
+
+
+def _order_note(log: LogStats) -> None:
+    """Out-of-order time stamps: kept in file order, and said (with where)."""
+    if log.non_monotonic_t:
+        where = ""
+        if log.first_non_monotonic_lines:
+            where = f" (first at lines {', '.join(map(str, log.first_non_monotonic_lines))})"
+        _err(f"note: {log.non_monotonic_t} samples have a time before the previous sample's"
+             f"{where}; they are used in file order")
+
+
+def _input_keys(log: LogStats) -> dict[str, Any]:
+    """Record keys saying what the input was (only when the log's unit is known, so a
+    plain CSV's record is as before): raw and calibrated units, the log's own
+    calibration (its autopilot's parameters)."""
+    keys: dict[str, Any] = {}
+    if log.mag_units != "raw":
+        keys["raw_units"] = "uT"  # offset and matrix input: the samples converted to uT
+        keys["input_units"] = log.mag_units
+    if log.log_calibration is not None:
+        keys["log_calibration"] = log.log_calibration
+    return keys
 
 
 def _field_settings(
     args: argparse.Namespace, initial: Calibration | None = None
 ) -> tuple[float | None, str]:
-    """(field_strength, units) for the estimator from the arguments (and a warm start)."""
+    """(field_strength, units) for the estimator from the arguments (and a warm start).
+
+    F is in uT: the magnetometer is converted to uT whenever its unit is known
+    (``--units`` or the log's own); an unknown ("raw") input is taken as it is.
+    """
     if args.field_strength is not None:
-        units = args.units if args.units is not None else "uT"
+        units = "uT"
         if initial is not None and (
             initial.units != units
             or not math.isclose(initial.field_strength, args.field_strength, rel_tol=1e-9)
@@ -151,12 +201,7 @@ def _field_settings(
             )
         return args.field_strength, units
     if initial is not None and initial.units != "raw":
-        if args.units is not None and args.units != initial.units:
-            _err(f"note: --units {args.units} ignored without --field-strength; "
-                 f"using the stored calibration's F = {initial.field_strength:g} {initial.units}")
         return initial.field_strength, initial.units
-    if args.units is not None:
-        _err(f"note: --units {args.units} ignored: without --field-strength the units are 'raw'")
     return None, "uT"
 
 
@@ -200,22 +245,28 @@ def _failure_record(
 # ----------------------------------------------------------------- fit
 def _cmd_fit(args: argparse.Namespace) -> int:
     config = _load_config(args.config)
-    log, chunks = _stream_log(args.file)
+    if args.output is not None:
+        _check_output(args.output, args.file, "--output")
+    log, chunks = _stream_log(args)
     field_strength, units = _field_settings(args)
     est = OnlineCalibrator(
         config, field_strength=field_strength, units=units, convention=args.convention
     )
     keep: list[LogChunk] = []  # what the report plots show (a bounded subsample)
     kept = 0
+    progress = Progress("fit", log, args.progress)
     for chunk in chunks:
         est.update_many(chunk.raw, chunk.accel)
         if args.plot is not None or args.report is not None:
             stride = max(1, log.rows_used // _REPORT_MAX_POINTS)
             keep.append(LogChunk(chunk.t_s[::stride], chunk.raw[::stride], None))
             kept += keep[-1].t_s.shape[0]
+        progress.update()
     decision = est.finish()
-    _err(f"fit: {log.rows_used} samples read from {log.source} ({_skipped_text(log)}), "
-         f"{_counters_text(est)}")
+    progress.close()
+    _order_note(log)
+    _err(f"fit: {log.rows_used} samples read from {log.source} in {progress.timing()} "
+         f"({_skipped_text(log)}), {_counters_text(est)}")
 
     cal = est.calibration
     if cal is not None:
@@ -224,16 +275,16 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     else:
         record = _failure_record(est, decision, field_strength)
         code = EXIT_NO_CALIBRATION
+    record.update(_input_keys(log))
     text = record_json(record)
     if args.output is None:
-        sys.stdout.write(text)
+        _write_stdout(text)
     else:
         try:
-            write_text_atomic(args.output, text)
-        except OSError as exc:
-            raise _UsageError(
-                f"--output: cannot write {args.output}: {exc.strerror or exc}"
-            ) from None
+            with atomic_output(args.output, (args.file,)) as fh:
+                fh.write(text)
+        except OutputError as exc:
+            raise _UsageError(str(exc)) from None
         what = "calibration" if code == EXIT_OK else f"record (state {record['state']})"
         _err(f"fit: wrote {what} to {args.output}")
     if args.plot is not None or args.report is not None:
@@ -241,6 +292,39 @@ def _cmd_fit(args: argparse.Namespace) -> int:
                        np.concatenate([c.raw for c in keep]), None)
         _write_fit_report(args, log.source, sub, cal, est)
     return code
+
+
+def _check_output(path: str, source: str, flag: str) -> None:
+    """Refuse an output that is the input or a special file, before any work."""
+    try:
+        resolve_output(path, (source,), flag)
+    except OutputError as exc:
+        raise _UsageError(str(exc)) from None
+
+
+def _write_stdout(text: str) -> None:
+    """The record on stdout; a write error (full disk, closed pipe) is a clear error."""
+    try:
+        sys.stdout.write(text)
+        sys.stdout.flush()
+    except OSError as exc:
+        _silence_stdout()
+        if isinstance(exc, BrokenPipeError):
+            raise
+        raise _UsageError(
+            f"cannot write the record to stdout: {exc.strerror or exc}") from None
+
+
+def _silence_stdout() -> None:
+    """Point fd 1 at /dev/null so the interpreter's final flush cannot fail again."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError, AttributeError):
+        pass
+    with contextlib.suppress(OSError, ValueError):
+        sys.stdout = open(os.devnull, "w")  # noqa: SIM115 - lives until exit
 
 
 def _write_fit_report(args: argparse.Namespace, source: str, log: LogChunk,
@@ -268,10 +352,12 @@ def _write_fit_report(args: argparse.Namespace, source: str, log: LogChunk,
 
 
 # ----------------------------------------------------------------- replay
-def _rows(chunks: Iterator[LogChunk]):
+def _rows(chunks: Iterator[LogChunk], progress: Progress | None = None):
     """(index, t_s, (x, y, z), accel tuple or None) for every usable row, streamed."""
     i = 0
     for c in chunks:
+        if progress is not None:
+            progress.update()
         acc = c.accel.tolist() if c.accel is not None else None
         for k, (t, r) in enumerate(zip(c.t_s.tolist(), c.raw.tolist(), strict=True)):
             yield i, t, r, (acc[k] if acc is not None else None)
@@ -297,28 +383,38 @@ def _open_view(path: str, source: str):
 def _cmd_replay(args: argparse.Namespace) -> int:
     config = _load_config(args.config)
     initial = _load_calibration(args.calibration) if args.calibration is not None else None
-    log, chunks = _stream_log(args.file)
+    inputs = (args.file,) + ((args.calibration,) if args.calibration is not None else ())
+    for path, flag in ((args.output, "--output"), (args.rerun_save, "--rerun-save")):
+        if path is not None:
+            try:
+                resolve_output(path, inputs, flag)
+            except OutputError as exc:
+                raise _UsageError(str(exc)) from None
+    if args.rerun_save is not None and os.path.realpath(args.rerun_save) == os.path.realpath(
+            args.output):
+        raise _UsageError("--rerun-save and --output name the same file")
+    log, chunks = _stream_log(args)
     field_strength, units = _field_settings(args, initial)
     est = OnlineCalibrator(
         config, field_strength=field_strength, units=units, convention=args.convention,
         initial=initial,
     )
     if not log.has_accel:
-        _err("note: no accelerometer columns in the log: heading_deg assumes a level sensor")
+        _err("note: no accelerometer in the log: heading_deg assumes a level sensor")
     view = _open_view(args.rerun_save, log.source) if args.rerun_save is not None else None
+    progress = Progress("replay", log, args.progress)
     try:
-        out = open(args.output, "w", encoding="utf-8", newline="")
-    except OSError as exc:
+        with atomic_output(args.output, inputs, newline="") as out:
+            code = _replay_rows(args, log, chunks, est, out, view, progress)
+    except OutputError as exc:
         if view is not None:
             view.close()
+            view = None
             with contextlib.suppress(OSError):
                 os.remove(args.rerun_save)
-        raise _UsageError(
-            f"--output: cannot write {args.output}: {exc.strerror or exc}"
-        ) from None
-    try:
-        code = _replay_rows(args, log, chunks, est, out, view)
+        raise _UsageError(str(exc)) from None
     finally:
+        progress.close()
         if view is not None:
             view.close()
     if view is not None:
@@ -326,65 +422,68 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     return code
 
 
-def _replay_rows(args, log: LogStats, chunks: Iterator[LogChunk], est, out, view) -> int:
+def _replay_rows(args, log: LogStats, chunks: Iterator[LogChunk], est, out, view,
+                 progress: Progress | None = None) -> int:
     """The replay loop: one CSV row per sample used (and the Rerun view, if any)."""
     rows = 0
     rejected = 0
     no_tilt = 0
     last_t = 0.0
-    with out:
-        writer = csv.writer(out, lineterminator="\n")
-        writer.writerow(REPLAY_COLUMNS + REPLAY_EXTRA_COLUMNS)
-        cal_seen: Calibration | None = None
-        fixed: list[str] = []
-        off = mat = None
-        for i, t_i, (x, y, z), a in _rows(chunks):
-            last_t = t_i
-            try:
-                ok = est.update((x, y, z), a) if a is not None else est.update((x, y, z))
-            except InvalidSample as exc:
-                ok = False
-                if rejected == 0:
-                    _err(f"note: sample {i} refused by the estimator: {exc}")
-            if not ok:
-                rejected += 1
-                continue
-            cal = est.calibration
-            if cal is None:
-                writer.writerow((_fmt_t(t_i), est.state.value, "", "", "", "", "", "", "",
-                                 "", ""))
-                rows += 1
-                if view is not None:
-                    view.log_sample(i, t_i, (x, y, z), True, None)
-                    view.log_state(i, t_i, est)
-                continue
-            if cal is not cal_seen:
-                cal_seen = cal
-                off = cal.offset.tolist()
-                mat = cal.body_matrix.tolist()
-                fixed = [_fmt(v) for v in off] + [
-                    _fmt(cal.heading_uncertainty_deg), cal.model.value
-                ]
-            dx, dy, dz = x - off[0], y - off[1], z - off[2]
-            cx = mat[0][0] * dx + mat[0][1] * dy + mat[0][2] * dz
-            cy = mat[1][0] * dx + mat[1][1] * dy + mat[1][2] * dz
-            cz = mat[2][0] * dx + mat[2][1] * dy + mat[2][2] * dz
-            try:
-                heading = (
-                    magnetic_heading_deg_scalar(cx, cy, cz, *a) if a is not None
-                    else magnetic_heading_deg_scalar(cx, cy, cz)
-                )
-            except ValueError:  # zero specific force (free fall): tilt is undefined
-                heading = None
-                no_tilt += 1
-            writer.writerow([_fmt_t(t_i), est.state.value, _fmt(heading), _fmt(cx),
-                             _fmt(cy), _fmt(cz), *fixed])
+    writer = csv.writer(out, lineterminator="\n")
+    writer.writerow(REPLAY_COLUMNS + REPLAY_EXTRA_COLUMNS)
+    cal_seen: Calibration | None = None
+    fixed: list[str] = []
+    off = mat = None
+    for i, t_i, (x, y, z), a in _rows(chunks, progress):
+        last_t = t_i
+        try:
+            ok = est.update((x, y, z), a) if a is not None else est.update((x, y, z))
+        except InvalidSample as exc:
+            ok = False
+            if rejected == 0:
+                _err(f"note: sample {i} refused by the estimator: {exc}")
+        if not ok:
+            rejected += 1
+            continue
+        cal = est.calibration
+        if cal is None:
+            writer.writerow((_fmt_t(t_i), est.state.value, "", "", "", "", "", "", "",
+                             "", ""))
             rows += 1
             if view is not None:
-                view.log_sample(i, t_i, (x, y, z), view.gate(est, (x, y, z)),
-                                (cx, cy, cz), heading_deg=heading)
+                view.log_sample(i, t_i, (x, y, z), True, None)
                 view.log_state(i, t_i, est)
+            continue
+        if cal is not cal_seen:
+            cal_seen = cal
+            off = cal.offset.tolist()
+            mat = cal.body_matrix.tolist()
+            fixed = [_fmt(v) for v in off] + [
+                _fmt(cal.heading_uncertainty_deg), cal.model.value
+            ]
+        dx, dy, dz = x - off[0], y - off[1], z - off[2]
+        cx = mat[0][0] * dx + mat[0][1] * dy + mat[0][2] * dz
+        cy = mat[1][0] * dx + mat[1][1] * dy + mat[1][2] * dz
+        cz = mat[2][0] * dx + mat[2][1] * dy + mat[2][2] * dz
+        try:
+            heading = (
+                magnetic_heading_deg_scalar(cx, cy, cz, *a) if a is not None
+                else magnetic_heading_deg_scalar(cx, cy, cz)
+            )
+        except ValueError:  # zero specific force (free fall): tilt is undefined
+            heading = None
+            no_tilt += 1
+        writer.writerow([_fmt_t(t_i), est.state.value, _fmt(heading), _fmt(cx),
+                         _fmt(cy), _fmt(cz), *fixed])
+        rows += 1
+        if view is not None:
+            view.log_sample(i, t_i, (x, y, z), view.gate(est, (x, y, z)),
+                            (cx, cy, cz), heading_deg=heading)
+            view.log_state(i, t_i, est)
     est.finish()
+    if progress is not None:
+        progress.close()
+    _order_note(log)
     if view is not None and log.rows_used:
         view.log_state(log.rows_used - 1, last_t, est, force=True)
     extra = ""
@@ -392,8 +491,9 @@ def _replay_rows(args, log: LogStats, chunks: Iterator[LogChunk], est, out, view
         extra += f", {rejected} refused by the estimator (no row)"
     if no_tilt:
         extra += f", {no_tilt} rows without heading (zero accelerometer reading)"
-    _err(f"replay: {log.rows_used} samples read from {log.source} ({_skipped_text(log)}), "
-         f"{rows} rows written to {args.output}{extra}")
+    timing = f" in {progress.timing()}" if progress is not None else ""
+    _err(f"replay: {log.rows_used} samples read from {log.source}{timing} "
+         f"({_skipped_text(log)}), {rows} rows written to {args.output}{extra}")
     _err(f"replay: at end of log: {_counters_text(est)}")
     return EXIT_OK if est.calibration is not None else EXIT_NO_CALIBRATION
 
@@ -403,12 +503,8 @@ def _replay_rows(args, log: LogStats, chunks: Iterator[LogChunk], est, out, view
 def _add_estimator_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--field-strength", type=_positive_float, metavar="F",
-        help="expected |field| after correction, in --units (default unit uT); without it "
-             "the calibration is in raw units ('raw')",
-    )
-    p.add_argument(
-        "--units", metavar="U",
-        help="unit of F, recorded in the calibration (default uT; only with --field-strength)",
+        help="expected |field| after correction, in uT; without it the calibration is in "
+             "raw units ('raw')",
     )
     p.add_argument(
         "--convention", choices=("symmetric", "seed"), default="symmetric",
@@ -419,6 +515,48 @@ def _add_estimator_options(p: argparse.ArgumentParser) -> None:
         help="TOML file whose [estimator] table sets EstimatorConfig fields "
              "(see configs/estimator.toml)",
     )
+
+
+def _nonneg_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
+    return value
+
+
+def _add_reader_options(p: argparse.ArgumentParser) -> None:
+    """The log options of fit and replay (CONVENTIONS.md, "Readers"; docs/readers.md)."""
+    g = p.add_argument_group("reading the log (docs/readers.md)")
+    exts = sorted(e.lstrip(".") for exts, _, _ in FORMATS.values() for e in exts)
+    g.add_argument("--format", metavar="FMT",
+                   help=f"log format: {', '.join(sorted(FORMATS))} or an extension "
+                        f"({', '.join(exts)}); default: by the file's extension (else CSV)")
+    g.add_argument("--instance", type=_nonneg_int, default=0, metavar="N",
+                   help="compass / sensor instance in ArduPilot, PX4 and CAN logs (default 0)")
+    g.add_argument("--topic", metavar="NAME",
+                   help="ROS 2 bags: the sensor_msgs/msg/MagneticField topic (default: the "
+                        "only one); PX4: the topic to read the field from")
+    g.add_argument("--columns", metavar="ROLE=NAME,...",
+                   help="CSV: header names of the roles t,mx,my,mz[,ax,ay,az][,gx,gy,gz], "
+                        "e.g. t=time,mx=mag_x,my=mag_y,mz=mag_z")
+    g.add_argument("--units", metavar="U",
+                   help=f"unit of the magnetometer values in the log ({', '.join(MAG_UNITS)}, "
+                        "or counts with --scale); they are converted to uT. Default: what the "
+                        "log format says; a CSV without it is taken as it is ('raw')")
+    g.add_argument("--scale", type=_positive_float, metavar="UT_PER_COUNT",
+                   help="with --units counts: micro-tesla per count")
+    g.add_argument("--accel-units", choices=("g", "m/s2"),
+                   help="unit of the accelerometer (default: detected from |a|, about 1 in g "
+                        "or 9.8 in m/s^2)")
+    g.add_argument("--mount", metavar="SPEC",
+                   help="sensor-to-body axes: the sensor axis of body x,y,z (FRD), e.g. "
+                        "x,-y,-z, or nine numbers (rows of the rotation)")
+    g.add_argument("--progress", choices=("auto", "always", "never"), default="auto",
+                   help="progress on stderr: a bar on a terminal (auto, default), lines "
+                        "(always), or none")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -438,7 +576,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "accepted, 3 when no acceptable fit exists (the record says why in "
                     "'reason'), 2 on unreadable input.",
     )
-    fit.add_argument("file", metavar="FILE", help="log file (CSV)")
+    fit.add_argument("file", metavar="FILE",
+                     help="log file: CSV, ArduPilot .bin, PX4 .ulg, ROS 2 .mcap/.db3, CAN "
+                          ".log/.asc/.blf")
     fit.add_argument("--output", "-o", metavar="CAL.json",
                      help="write the record to this file instead of stdout")
     fit.add_argument("--plot", metavar="FILE.png",
@@ -447,6 +587,7 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("--report", metavar="DIR",
                      help="write the report as several PNGs and an index.md into DIR")
     _add_estimator_options(fit)
+    _add_reader_options(fit)
     fit.set_defaults(handler=_cmd_fit)
 
     replay = sub.add_parser(
@@ -458,7 +599,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "Exit 0 when a calibration is in force at the end, 3 when not, 2 on "
                     "unreadable input.",
     )
-    replay.add_argument("file", metavar="FILE", help="log file (CSV)")
+    replay.add_argument("file", metavar="FILE",
+                        help="log file: CSV, ArduPilot .bin, PX4 .ulg, ROS 2 .mcap/.db3, "
+                             "CAN .log/.asc/.blf")
     replay.add_argument("--output", "-o", metavar="OUT.csv", required=True,
                         help="the CSV to write")
     replay.add_argument("--calibration", metavar="CAL.json",
@@ -468,6 +611,7 @@ def build_parser() -> argparse.ArgumentParser:
                              "points, the fitted ellipsoid, parameters and quality over time, "
                              "state changes); open it with `rerun X.rrd`")
     _add_estimator_options(replay)
+    _add_reader_options(replay)
     replay.set_defaults(handler=_cmd_replay)
 
     demo.add_parser(sub)

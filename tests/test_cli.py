@@ -142,15 +142,36 @@ def test_fit_without_field_strength_is_raw(capsys, logs):
     assert abs(norms.mean() / rec["field_strength"] - 1) < 0.005
 
 
-def test_fit_units_and_convention_options(capsys, logs):
-    code, out, _ = run(capsys, "fit", logs["tumble"], "--field-strength", "50000",
-                       "--units", "nT", "--convention", "seed")
+def test_fit_units_and_convention_options(capsys, logs, tmp_path):
+    # --units is the unit of the log's values: converted to uT, F in uT (issue 13)
+    code, out, _ = run(capsys, "fit", logs["tumble"], "--field-strength", F, "--convention",
+                       "seed")
     assert code == 0
+    base = json.loads(out)
+    assert (base["units"], base["field_strength"], base["convention"]) == ("uT", F, "seed")
+    assert "raw_units" not in base and "input_units" not in base  # a plain CSV: as before
+    nt = tmp_path / "tumble_nT.csv"
+    with open(logs["tumble"]) as src, open(nt, "w") as dst:
+        dst.write(src.readline())
+        for line in src:
+            v = line.rstrip("\n").split(",")
+            dst.write(",".join([v[0]] + [repr(float(x) * 1000.0) for x in v[1:4]] + v[4:]) + "\n")
+    code, out, err = run(capsys, "fit", nt, "--field-strength", F, "--units", "nT",
+                         "--convention", "seed")
+    assert code == 0, err
     rec = json.loads(out)
-    assert (rec["units"], rec["field_strength"], rec["convention"]) == ("nT", 50000.0, "seed")
-    # --units without --field-strength is ignored (raw), and says so
-    code, out, err = run(capsys, "fit", logs["tumble"], "--units", "nT")
-    assert code == 0 and json.loads(out)["units"] == "raw" and "--units nT ignored" in err
+    assert (rec["units"], rec["raw_units"], rec["input_units"]) == ("uT", "uT", "nT")
+    np.testing.assert_allclose(rec["offset"], base["offset"], rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(rec["matrix"], base["matrix"], rtol=1e-6, atol=1e-9)
+    # a unit it does not know is refused, not recorded as a label
+    code, _, err = run(capsys, "fit", logs["tumble"], "--units", "furlongs")
+    assert code == 2 and "unknown unit 'furlongs'" in err
+    code, _, err = run(capsys, "fit", logs["tumble"], "--units", "counts")
+    assert code == 2 and "--scale" in err
+    code, out, err = run(capsys, "fit", logs["tumble"], "--units", "counts", "--scale", "0.5",
+                         "--field-strength", F / 2)
+    assert code == 0, err
+    assert json.loads(out)["input_units"] == "counts"
 
 
 def test_fit_output_file(capsys, logs, tmp_path):
@@ -187,15 +208,15 @@ def test_fit_not_accepted_record_is_refused_as_calibration(capsys, logs, tmp_pat
     assert code == 2 and "only 'accepted' records are usable" in err
 
 
-@pytest.mark.parametrize("kind", ["missing", "directory", "no_header", "semicolon", "binary"])
+@pytest.mark.parametrize("kind", ["missing", "directory", "no_header", "whitespace", "binary"])
 def test_fit_unreadable_input(capsys, tmp_path, kind):
     p = tmp_path / "log.csv"
     if kind == "directory":
         p.mkdir()
     elif kind == "no_header":
         p.write_text("0.0,1,2,3\n0.1,1,2,3\n")
-    elif kind == "semicolon":
-        p.write_text("t;mx;my;mz\n0;1;2;3\n")
+    elif kind == "whitespace":
+        p.write_text("t mx my mz\n0 1 2 3\n")
     elif kind == "binary":
         p.write_bytes(b"\xff\xfe\x00garbage\x80\x81")
     code, out, err = run(capsys, "fit", p)

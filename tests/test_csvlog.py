@@ -7,7 +7,7 @@ import pathlib
 import numpy as np
 import pytest
 
-from magsphere.csvlog import LogData, LogFormatError, read_log
+from magsphere.csvlog import LogData, LogFormatError, LogStats, iter_log, parse_columns, read_log
 
 SHARED = pathlib.Path(__file__).resolve().parents[2] / "shared" / "data"
 
@@ -112,18 +112,90 @@ def test_bad_accel_has_its_own_reason(tmp_path):
 
 
 def test_non_monotonic_time_kept_in_order(tmp_path):
-    text = "t,mx,my,mz\n0,1,1,1\n2,1,1,1\n1,1,1,1\n1,1,1,1\n3,1,1,1\n"
+    text = "t,mx,my,mz\n0,1,1,1\n2,1,1,1\n1,1,1,1\n1,2,1,1\n3,1,1,1\n0.5,1,1,1\n"
+    st = LogStats("")
+    chunks = list(iter_log(write(tmp_path, text), st))
+    np.testing.assert_array_equal(np.concatenate([c.t_s for c in chunks]), [0, 2, 1, 1, 3, 0.5])
+    assert st.non_monotonic_t == 2
+    assert st.first_non_monotonic_lines == [4, 7]  # reported, with where
+    assert st.rows_skipped == 0
+
+
+def test_duplicate_rows_are_refused_like_the_service(tmp_path):
+    # the same time and field twice is a repeated record (the service: mag_duplicate);
+    # the same time with another field is a second sample and is kept
+    text = "t,mx,my,mz\n0,1,1,1\n1,1,1,1\n1,1,1,1\n1,2,1,1\n2,1,1,1\n"
     d = read_log(write(tmp_path, text))
-    np.testing.assert_array_equal(d.t_s, [0, 2, 1, 1, 3])
-    assert d.non_monotonic_t == 1
-    assert d.rows_skipped == 0
+    np.testing.assert_array_equal(d.t_s, [0, 1, 1, 2])
+    assert d.skipped_by_reason == {"duplicate": 1}
+    assert d.first_skipped_lines == (4,)
 
 
 def test_unbalanced_quote_is_malformed(tmp_path):
     text = 't,mx,my,mz\n0,1,1,1\n1,"1,1,1\n2,1,1,1\n'
     d = read_log(write(tmp_path, text))
-    assert d.samples == 1
+    assert d.samples == 2
     assert d.skipped_by_reason == {"malformed_csv": 1}
+
+
+def test_unbalanced_quote_never_swallows_the_rows_after_it(tmp_path):
+    # issue 16 item 7: a quote at row 1000 of 3001 used to hide 998 rows uncounted
+    rows = [f"{i},{i % 7},{i % 5},{i % 3}" for i in range(3001)]
+    rows[1000] = '1000,"4,0,1'
+    d = read_log(write(tmp_path, "t,mx,my,mz\n" + "\n".join(rows) + "\n"))
+    assert d.rows_total == 3001
+    assert d.samples == 3000 and d.skipped_by_reason == {"malformed_csv": 1}
+    assert d.first_skipped_lines == (1002,)
+    assert d.samples + d.rows_skipped == d.rows_total  # every row used or counted
+
+
+def test_quoted_fields_still_read(tmp_path):
+    d = read_log(write(tmp_path, '"t","mx","my","mz"\n"0","1","2","3"\n1,4,5,6\n'))
+    np.testing.assert_array_equal(d.raw, [[1, 2, 3], [4, 5, 6]])
+
+
+@pytest.mark.parametrize("text", ["1_00.5", "\u0661\u0662", "\u0661.5", "0x10", "1e", "--1",
+                                  "\uff11", "1.5\u00a0"])
+def test_python_only_number_syntax_is_refused(tmp_path, text):
+    d = read_log(write(tmp_path, f"t,mx,my,mz\n0,1,2,3\n1,{text},2,3\n2,1,2,3\n"))
+    assert d.samples == 2
+    assert d.skipped_by_reason == {"non_numeric": 1}
+
+
+def test_plain_numbers_of_every_spelling_are_read(tmp_path):
+    d = read_log(write(tmp_path, "t,mx,my,mz\n0,+1.,-.5,2E-3\n1, 7 ,1e+2,-0\n"))
+    np.testing.assert_array_equal(d.raw, [[1.0, -0.5, 0.002], [7.0, 100.0, 0.0]])
+
+
+def test_a_giant_line_is_bounded_and_counted(tmp_path):
+    from magsphere.csvlog import MAX_LINE_CHARS
+
+    giant = "1," + "9" * (3 * MAX_LINE_CHARS) + ",1,1"
+    d = read_log(write(tmp_path, f"t,mx,my,mz\n0,1,1,1\n{giant}\n2,1,1,1\n"))
+    assert d.samples == 2
+    assert d.skipped_by_reason == {"line_too_long": 1}
+    assert d.first_skipped_lines == (3,)
+
+
+def test_giant_line_memory_is_bounded(tmp_path):
+    # issue 16: a single 200 MB line took 2.4 GB; now it is read in bounded pieces
+    import subprocess
+    import sys
+
+    p = tmp_path / "giant.csv"
+    with open(p, "w") as fh:
+        fh.write("t,mx,my,mz\n0,1,1,1\n1,")
+        block = "7" * (1 << 20)
+        for _ in range(64):  # one 64 MB line
+            fh.write(block)
+        fh.write(",1,1\n2,1,1,1\n")
+    code = ("import resource, sys; from magsphere.csvlog import read_log; d = read_log(sys.argv[1]);"
+            "print(d.samples, d.skipped_by_reason, "
+            "resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
+    out = subprocess.run([sys.executable, "-c", code, str(p)], capture_output=True, text=True,
+                         check=True).stdout.split()
+    assert out[0] == "2" and "line_too_long" in out[1]
+    assert int(out[-1]) < 200 * 1024  # kB: far below the 64 MB line (interpreter + numpy)
 
 
 def test_large_file_in_chunks(tmp_path):
@@ -153,19 +225,57 @@ def test_header_errors_name_the_column(tmp_path, header, match):
         read_log(write(tmp_path, header + "\n1,2,3,4,5,6\n"))
 
 
-@pytest.mark.parametrize(
-    "sep,label", [(";", "semicolon"), ("\t", "tab"), ("|", "pipe"), (" ", "whitespace")]
-)
-def test_wrong_delimiter_is_reported(tmp_path, sep, label):
+@pytest.mark.parametrize("sep", [";", "\t", "|"])
+def test_delimiter_is_sniffed(tmp_path, sep):
     text = sep.join(["t_s", "mx", "my", "mz"]) + "\n" + sep.join(["0", "1", "2", "3"]) + "\n"
-    with pytest.raises(LogFormatError, match=f"{label}-separated.*comma-separated"):
-        read_log(write(tmp_path, text))
+    d = read_log(write(tmp_path, text))
+    np.testing.assert_array_equal(d.raw, [[1, 2, 3]])
+
+
+def test_whitespace_separated_is_reported(tmp_path):
+    with pytest.raises(LogFormatError, match="whitespace-separated"):
+        read_log(write(tmp_path, "t_s mx my mz\n0 1 2 3\n"))
 
 
 def test_decimal_comma_semicolon_file(tmp_path):
     text = "t_s;mx;my;mz\n0,0;1,5;2,5;3,5\n"
-    with pytest.raises(LogFormatError, match="semicolon-separated"):
+    with pytest.raises(LogFormatError, match="decimal comma"):
         read_log(write(tmp_path, text))
+
+
+def test_columns_map_other_names_and_gyro(tmp_path):
+    text = ("time;mag_x;mag_y;mag_z;acc_x;acc_y;acc_z;wx;wy;wz\n"
+            "0.5;1;2;3;0;0;-9.8;0.1;0.2;0.3\n")
+    cols = parse_columns("t=time,mx=mag_x,my=mag_y,mz=mag_z,ax=acc_x,ay=acc_y,az=acc_z,"
+                         "gx=wx,gy=wy,gz=wz")
+    st = LogStats("")
+    (chunk,) = list(iter_log(write(tmp_path, text), st, columns=cols))
+    np.testing.assert_array_equal(chunk.t_s, [0.5])
+    np.testing.assert_array_equal(chunk.raw, [[1, 2, 3]])
+    np.testing.assert_array_equal(chunk.accel, [[0, 0, -9.8]])
+    np.testing.assert_array_equal(chunk.gyro, [[0.1, 0.2, 0.3]])
+    assert st.has_gyro and st.has_accel
+
+
+def test_gyro_columns_by_default_name(tmp_path):
+    (chunk,) = list(iter_log(write(tmp_path, "t,mx,my,mz,gx,gy,gz\n0,1,2,3,4,5,6\n")))
+    assert chunk.accel is None
+    np.testing.assert_array_equal(chunk.gyro, [[4, 5, 6]])
+    with pytest.raises(LogFormatError, match="gyro columns are incomplete"):
+        read_log(write(tmp_path, "t,mx,my,mz,gx\n0,1,2,3,4\n"))
+
+
+@pytest.mark.parametrize("spec,match", [("t", "not ROLE=NAME"), ("q=x", "unknown role"),
+                                        ("t=a,t=b", "given twice")])
+def test_bad_columns_spec(spec, match):
+    with pytest.raises(LogFormatError, match=match):
+        parse_columns(spec)
+
+
+def test_mapped_column_missing_names_the_flag(tmp_path):
+    with pytest.raises(LogFormatError, match="missing magnetometer column 'mag_y'.*--columns"):
+        read_log(write(tmp_path, "time,mag_x,mz\n0,1,2\n"),
+                 columns=parse_columns("t=time,mx=mag_x,my=mag_y"))
 
 
 @pytest.mark.parametrize(
