@@ -16,7 +16,9 @@ The field (gauss) is read from, in this order of preference (``--topic`` forces 
     compensation (``CAL_MAGn_[XYZ]COMP``) is not undone (a note when non-zero).
 
 The accelerometer and gyro are ``sensor_combined`` (body FRD, m/s^2 and rad/s),
-held and paired with each field sample. The ``CAL_MAGn_*`` parameters of the
+held and paired with each field sample; a field sample with no IMU sample in the
+``IMU_HOLD_S`` before it is counted (``no_imu``) and skipped, as a CSV row
+without its accelerometer values is. The ``CAL_MAGn_*`` parameters of the
 sensor are reported (``log_calibration``).
 
 pyulog reads the chosen topics of the whole file into memory (not a stream);
@@ -162,6 +164,11 @@ def read(path: str, stats: LogStats, opts: ReadOptions) -> Iterator[LogChunk]:
     stats.rows_total = int(t.size)
     if bad:
         stats.skipped_by_reason["non_finite"] = bad
+    if accel is not None:  # as a CSV row without its accelerometer: counted and skipped
+        lone = good & ~np.all(np.isfinite(accel), axis=1)
+        if lone.any():
+            stats.skipped_by_reason["no_imu"] = int(np.count_nonzero(lone))
+            good &= ~lone
     for i in range(0, t.size, CHUNK_ROWS):
         sl = slice(i, i + CHUNK_ROWS)
         g = good[sl]
