@@ -189,8 +189,8 @@ def test_giant_line_memory_is_bounded(tmp_path):
         for _ in range(64):  # one 64 MB line
             fh.write(block)
         fh.write(",1,1\n2,1,1,1\n")
-    code = ("import resource, sys; from magsphere.csvlog import read_log; d = read_log(sys.argv[1]);"
-            "print(d.samples, d.skipped_by_reason, "
+    code = ("import resource, sys; from magsphere.csvlog import read_log; "
+            "d = read_log(sys.argv[1]); print(d.samples, d.skipped_by_reason, "
             "resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
     out = subprocess.run([sys.executable, "-c", code, str(p)], capture_output=True, text=True,
                          check=True).stdout.split()
