@@ -4,8 +4,10 @@ Writes a simulated CSV log (t_s, mx, my, mz, ax, ay, az: a tumble through a rand
 distortion, repeated with increasing time) of about ``--size-mb`` MB in a temporary
 folder, then runs ``fit`` and ``replay`` on it in fresh child processes and on a
 small log of the same kind (the baseline, side by side), and prints a Markdown
-table: rows, file size, wall time, rows/s, peak RSS (``VmHWM``) and the growth of the
-peak against the small log. Flat = the peak does not grow with the file.
+table: rows, file size, wall time, rows/s, peak RSS (``VmHWM``), the growth of the
+peak against the small log and the progress lines the command printed
+(``--progress always``: one every ``magsphere.progress.LINE_PERIOD_S`` s, the last
+at 100 %). Flat = the peak does not grow with the file.
 The replay output (about the size of the input) is written next to it and deleted.
 
 Run from the repository root: ``python -m benchmarks.big_log [--size-mb 1024] [--quick]``.
@@ -63,8 +65,9 @@ def write_log(path: Path, rows: int, seed: int = 0) -> int:
     return n_blocks * BLOCK_ROWS
 
 
-def run_child(args: list[str]) -> tuple[float, int, int]:
-    """(wall s, peak RSS kB, exit code) of ``magsphere ARGS`` in a fresh process."""
+def run_child(args: list[str]) -> tuple[float, int, int, list[str]]:
+    """(wall s, peak RSS kB, exit code, progress lines) of ``magsphere ARGS`` in a fresh
+    process."""
     t0 = time.perf_counter()
     proc = subprocess.run([sys.executable, "-c", CHILD, *args], capture_output=True, text=True,
                           cwd=REPO_ROOT, check=False)
@@ -73,7 +76,8 @@ def run_child(args: list[str]) -> tuple[float, int, int]:
     if not line:
         raise RuntimeError(f"magsphere {args[0]} failed:\n{proc.stderr[-3000:]}")
     _, hwm, _, code = line[0].split()
-    return wall, int(hwm), int(code)
+    progress = [ln for ln in proc.stderr.splitlines() if "%" in ln and "samples," in ln]
+    return wall, int(hwm), int(code), progress
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -100,15 +104,18 @@ def main(argv: list[str] | None = None) -> int:
             peaks = {}
             for name, path, n in (("small", small, SMALL_ROWS), ("big", big, rows)):
                 extra = ["--output", str(tmp / f"{name}.out.csv")] if cmd == "replay" else []
-                wall, hwm, code = run_child([cmd, str(path), "--field-strength", "50", *extra])
+                wall, hwm, code, progress = run_child(
+                    [cmd, str(path), "--field-strength", "50", "--progress", "always", *extra])
                 peaks[name] = hwm
+                last = progress[-1].split("] ")[-1].split("%")[0].strip() if progress else "-"
                 out_rows.append([cmd, name, n, fmt(path.stat().st_size / 2**20), fmt(wall),
                                  fmt(n / wall), fmt(hwm / 1024), code,
                                  "-" if name == "small"
-                                 else fmt((hwm - peaks["small"]) / 1024)])
+                                 else fmt((hwm - peaks["small"]) / 1024),
+                                 f"{len(progress)} (last {last} %)"])
                 (tmp / f"{name}.out.csv").unlink(missing_ok=True)
         print(table(["command", "log", "rows", "MB", "wall s", "rows/s", "peak RSS MB",
-                     "exit", "peak growth vs small MB"], out_rows))
+                     "exit", "peak growth vs small MB", "progress lines"], out_rows))
         print("\nFlat memory: the peak RSS of the big log within a few MB of the small log's "
               "(the whole big log as float arrays would be "
               f"{rows * 7 * 8 / 2**20:.0f} MB).")

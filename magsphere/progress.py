@@ -40,6 +40,7 @@ class Progress:
         self.t0 = clock()
         self._next = self.t0 + self._period
         self._drawn = False
+        self._closed = False
         self.updates = 0
 
     def fraction(self) -> float | None:
@@ -78,7 +79,11 @@ class Progress:
         self.stream.flush()
 
     def close(self) -> None:
-        """Clear the bar (a terminal), so the summary line starts clean."""
+        """Clear the bar (a terminal), so the summary line starts clean; when not on a
+        terminal (``--progress always``) the last line says where the reading ended."""
+        if self.enabled and not self._tty and not self._closed:
+            self._closed = True
+            self.update(force=True)
         if self._drawn:
             self.stream.write("\r\x1b[K")
             self.stream.flush()
