@@ -276,6 +276,11 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         record = _failure_record(est, decision, field_strength)
         code = EXIT_NO_CALIBRATION
     record.update(_input_keys(log))
+    if log.log_calibration is not None:
+        lc = log.log_calibration
+        values = ", ".join(f"{k}={v:g}" for k, v in lc["parameters"].items()) or "none logged"
+        _err(f"fit: the log's own calibration ({lc['source']} instance {lc['instance']}, beside "
+             f"ours in the record's 'log_calibration'): {values}")
     text = record_json(record)
     if args.output is None:
         _write_stdout(text)

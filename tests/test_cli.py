@@ -558,3 +558,20 @@ def test_real_replay_partial_coverage_falls_back(capsys, tmp_path):
     assert code in (0, 3), err
     models = {r["model"] for r in rows if r["model"]}
     assert "ellipsoid" not in models, models
+
+
+def test_replay_refuses_duplicates_and_reports_out_of_order(capsys, logs, tmp_path):
+    # issue 16 item 7: a repeated row (same time and field) is refused as the service
+    # refuses mag_duplicate; a time stepping back is used in order and reported
+    lines = pathlib.Path(logs["tumble"]).read_text().splitlines()
+    dup = lines[:101] + [lines[100]] + lines[101:]
+    back = dup[:301] + [dup[150]] + dup[301:]  # an old sample again, later in the file
+    p = tmp_path / "dup.csv"
+    p.write_text("\n".join(back) + "\n")
+    out = tmp_path / "out.csv"
+    code, _, err = run(capsys, "replay", p, "-o", out, "--field-strength", F)
+    assert code == 0, err
+    _, rows = read_csv(out)
+    assert len(rows) == len(lines) - 1 + 1  # every original row, the back-step, no duplicate
+    assert "duplicate 1" in err and "first at lines 102" in err
+    assert "1 samples have a time before the previous sample's (first at lines 302)" in err
