@@ -62,7 +62,8 @@ def rec():
 
 
 # ------------------------------------------------------------------ ROS 2
-def test_ros2_mcap_gives_the_csv_record(capsys, rec, tmp_path):
+@pytest.mark.parametrize("ext", ["mcap", "db3"])
+def test_ros2_bag_gives_the_csv_record(capsys, rec, tmp_path, ext):
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosbags.typesys import Stores, get_typestore
 
@@ -78,7 +79,8 @@ def test_ros2_mcap_gives_the_csv_record(capsys, rec, tmp_path):
         return vec(x=float(v[0]), y=-float(v[1]), z=-float(v[2]))
 
     bag = tmp_path / "drive"
-    with Writer(bag, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+    plugin = StoragePlugin.MCAP if ext == "mcap" else StoragePlugin.SQLITE3
+    with Writer(bag, version=9, storage_plugin=plugin) as w:
         c_mag = w.add_connection("/imu/mag", mf.__msgtype__, typestore=ts)
         c_imu = w.add_connection("/imu/data_raw", imu_t.__msgtype__, typestore=ts)
         for i, ti in enumerate(t):
@@ -92,7 +94,7 @@ def test_ros2_mcap_gives_the_csv_record(capsys, rec, tmp_path):
             f = mf(header=h, magnetic_field=flu(raw[i] * 1e-6),
                    magnetic_field_covariance=np.zeros(9))
             w.write(c_mag, ns, ts.serialize_cdr(f, mf.__msgtype__))
-    mcap = bag / "drive.mcap"
+    mcap = bag / f"drive.{ext}"
     assert mcap.is_file()
     csv = write_csv(tmp_path / "drive.csv", np.round(t * 1e9) * 1e-9, raw, acc, gyro)
     code_a, a, err = fit(capsys, mcap, "--field-strength", F)
@@ -131,6 +133,18 @@ def test_candump_log_gives_the_csv_record(capsys, rec, tmp_path):
     code_b, b, _ = fit(capsys, csv, "--field-strength", F)
     assert code_a == code_b
     same_record(a, b, rtol=1e-6, atol=1e-6)  # the frames' integer scaling round trip
+    # replay gives the same rows too
+    outs = []
+    for src in (log, csv):
+        out = tmp_path / f"{src.suffix[1:]}.replay.csv"
+        assert main(["replay", str(src), "-o", str(out), "--field-strength", str(F)]) == 0
+        outs.append(np.genfromtxt(out, delimiter=",", names=True, dtype=None, encoding="utf-8"))
+    capsys.readouterr()
+    x, y = outs
+    assert x.shape == y.shape == (len(rec),)
+    assert (x["state"] == y["state"]).all()
+    np.testing.assert_array_equal(x["t"], y["t"])
+    np.testing.assert_allclose(x["heading_deg"], y["heading_deg"], atol=1e-6, equal_nan=True)
 
 
 # ------------------------------------------------------------------ ArduPilot
@@ -299,6 +313,11 @@ def test_format_flag_overrides_the_extension(capsys, rec, tmp_path):
     assert code == 0, err
     code, _, err = fit(capsys, p, "--format", "nope")
     assert code == 2 and "unknown format" in err
+    # options that mean nothing for a format are refused, not ignored
+    code, _, err = fit(capsys, p, "--format", "csv", "--instance", "2")
+    assert code == 2 and "--instance is for" in err
+    code, _, err = fit(capsys, p, "--format", "csv", "--topic", "/imu/mag")
+    assert code == 2 and "--topic is for" in err
 
 
 def test_csv_columns_flag(capsys, rec, tmp_path):

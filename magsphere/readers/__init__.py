@@ -116,6 +116,9 @@ def open_log(path: str, options: ReadOptions | None = None) -> tuple[LogStats, I
     fmt = format_of(path, opts.format)
     if opts.columns and fmt != "csv":
         raise LogFormatError("--columns is for CSV logs only")
+    if opts.instance and fmt in ("csv", "ros2"):
+        raise LogFormatError(f"--instance is for ArduPilot, PX4 and CAN logs ({fmt} logs hold "
+                             "one sensor; a bag's sensors are chosen with --topic)")
     if opts.topic is not None and fmt not in ("ros2", "px4"):
         raise LogFormatError("--topic is for ROS 2 bags (.mcap, .db3) and PX4 logs only")
     if opts.accel_units is not None and opts.accel_units not in ACCEL_UNITS:
