@@ -168,7 +168,7 @@ def write_dataflash(path, t, logged, ofs, mot, accel, gyro, params) -> None:
         for inst in (0, 1):  # a second compass, which --instance 0 must not take
             m = logged[i] if inst == 0 else logged[i] * 0.5
             out += b"\xa3\x95\x41" + struct.pack("<QB9hBI", us, inst, *np.round(m).astype(int),
-                                                 *ofs, *mot[i], 1, us)
+                                                 *ofs, *mot[i], 1, us % 2**32)
     pathlib.Path(path).write_bytes(bytes(out))
 
 

@@ -19,11 +19,16 @@ and paired with each MAG sample. Instance N of the compass (``--instance``) is M
 with ``I = N`` (older logs: MAG, MAG2, MAG3), its parameters those with the
 instance suffix (COMPASS_OFS2_X, COMPASS_DIA2_X, COMPASS_SCALE2 ...). The log's
 own COMPASS_* parameters of that instance are reported (``log_calibration``).
+
+The file is read in blocks (flat memory): pymavlink's ``DFFormat`` decodes the
+FMT-defined record layouts; its ``DFReader_binary`` is not used to read, since it
+indexes every record's offset in Python lists when it opens a file.
 """
 
 from __future__ import annotations
 
 import os
+import struct
 from collections.abc import Iterator
 from typing import TYPE_CHECKING
 
@@ -64,62 +69,130 @@ def correction_matrix(params: dict[str, float], instance: int) -> tuple[np.ndarr
     return d, (s if s > 0 else 1.0)
 
 
+#: Bytes read from the file at a time (the reader holds about this much).
+READ_BLOCK = 1 << 20
+_HEAD = b"\xa3\x95"
+_FMT_TYPE = 0x80
+
+
+def _value(v):
+    if isinstance(v, bytes):
+        return v.split(b"\0", 1)[0].decode("ascii", "replace")
+    return v
+
+
+def records(fh, wanted: set[str], stats: LogStats) -> Iterator[tuple[str, dict]]:
+    """(name, {column: value}) of the records named in ``wanted``, in file order.
+
+    A streaming reader of the DataFlash format: FMT records define the others
+    (pymavlink's ``DFFormat`` turns a format string into its struct and
+    multipliers). pymavlink's ``DFReader_binary`` indexes every record's offset
+    when it opens a file (a Python list entry per record: hundreds of MB for a big
+    log), so it is not used for the reading itself. Bytes that are not a record
+    header (corruption, trailing space) are skipped until the next header.
+    """
+    formats = {_FMT_TYPE: DFReader.DFFormat(_FMT_TYPE, "FMT", 89, "BBnNZ",
+                                            "Type,Length,Name,Format,Columns")}
+    data = b""
+    pos = 0
+    base = 0  # file offset of data[0]
+    eof = False
+    junk = 0
+    while True:
+        if len(data) - pos < 512 and not eof:
+            more = fh.read(READ_BLOCK)
+            eof = not more
+            base += pos
+            data = data[pos:] + more
+            pos = 0
+        if len(data) - pos < 3:
+            break
+        if data[pos] != 0xA3 or data[pos + 1] != 0x95:
+            nxt = data.find(_HEAD, pos + 1)
+            step = (nxt if nxt >= 0 else max(len(data) - 1, pos + 1)) - pos
+            junk += step
+            pos += step
+            continue
+        fmt = formats.get(data[pos + 2])
+        if fmt is None:  # a type with no FMT: not a record header after all
+            junk += 1
+            pos += 1
+            continue
+        end = pos + fmt.len
+        if end > len(data):
+            if eof:
+                break  # the last record was cut short
+            continue
+        body = data[pos + 3:end]
+        pos = end
+        stats.position = base + pos
+        if fmt.type == _FMT_TYPE:
+            t, length, name, form, cols = (_value(v) for v in struct.unpack(fmt.msg_struct, body))
+            try:
+                formats[t] = DFReader.DFFormat(t, name, length, form, cols)
+            except Exception:  # an unknown format character: that type is not readable
+                formats.pop(t, None)
+            continue
+        if fmt.name not in wanted:
+            continue
+        values = struct.unpack(fmt.msg_struct, body)
+        rec = {}
+        for col, v, mul in zip(fmt.columns, values, fmt.msg_mults, strict=False):
+            v = _value(v)
+            rec[col] = v * mul if mul is not None and not isinstance(v, str) else v
+        yield fmt.name, rec
+    if junk:
+        stats.notes.append(f"{junk} bytes of the log were not records (skipped)")
+
+
 def read(path: str, stats: LogStats, opts: ReadOptions) -> Iterator[LogChunk]:
     if not os.path.isfile(path):
         raise LogFormatError(f"{path}: log file not found")
-    try:
-        log = DFReader.DFReader_binary(path, zero_time_base=False)
-    except Exception as exc:  # DFReader raises several kinds for a file that is not a log
-        raise LogFormatError(f"{path}: not an ArduPilot DataFlash log: {exc}") from None
     inst = opts.instance
     mag_types = {"MAG"} | ({f"MAG{inst + 1}"} if inst else set())
     stats.mag_units = "mG"
     stats.accel_units = "m/s2"
-    stats.size = int(getattr(log, "data_len", 0))
+    stats.size = os.path.getsize(path)
     params: dict[str, float] = {}
     d_inv, scale, key = np.eye(3), 1.0, None
     acc, gyr = Hold(), Hold()
     out = ChunkBuilder(stats, accel=True, gyro=True)
     seen_imu = False
     names = param_names(inst)
-    while True:
-        try:
-            m = log.recv_match(type=["PARM", "IMU", *sorted(mag_types)])
-        except Exception as exc:  # a corrupt record part way: what was read is used
-            stats.notes.append(f"reading stopped early: {exc}")
-            break
-        if m is None:
-            break
-        stats.position = int(getattr(log, "offset", 0))
-        kind = m.get_type()
-        if kind == "PARM":
-            params[m.Name] = float(m.Value)
-            continue
-        if kind == "IMU":
-            if getattr(m, "I", 0) != 0:
+    with open(path, "rb") as fh:
+        if fh.read(2) != _HEAD:
+            raise LogFormatError(f"{path}: not an ArduPilot DataFlash log (no record header "
+                                 "at the start)")
+        fh.seek(0)
+        for kind, m in records(fh, {"PARM", "IMU", *mag_types}, stats):
+            if kind == "PARM":
+                params[m["Name"]] = float(m["Value"])
                 continue
-            t = m.TimeUS * 1e-6
-            acc.set(t, (m.AccX, m.AccY, m.AccZ))
-            gyr.set(t, (m.GyrX, m.GyrY, m.GyrZ))
-            seen_imu = True
-            continue
-        if kind == "MAG" and getattr(m, "I", 0) != inst:
-            continue
-        now = tuple(params.get(names[k], 0.0) for k in ("scale", "dia_x", "dia_y", "dia_z",
-                                                          "odi_x", "odi_y", "odi_z"))
-        if now != key:  # the correction parameters changed: recompute its inverse
-            key = now
-            d, scale = correction_matrix(params, inst)
-            d_inv = np.linalg.inv(d)
-        t = m.TimeUS * 1e-6
-        logged = np.array([m.MagX, m.MagY, m.MagZ], dtype=float)
-        mot = np.array([getattr(m, "MOX", 0.0), getattr(m, "MOY", 0.0), getattr(m, "MOZ", 0.0)])
-        ofs = np.array([m.OfsX, m.OfsY, m.OfsZ], dtype=float)
-        raw = d_inv @ (logged - mot) / scale - ofs
-        chunk = out.add(t, raw, acc.at(t), gyr.at(t))
-        if chunk is not None:
-            stats.has_accel = stats.has_gyro = seen_imu
-            yield _imu(chunk, seen_imu)
+            if kind == "IMU":
+                if m.get("I", 0) != 0:
+                    continue
+                t = m["TimeUS"] * 1e-6
+                acc.set(t, (m["AccX"], m["AccY"], m["AccZ"]))
+                gyr.set(t, (m["GyrX"], m["GyrY"], m["GyrZ"]))
+                seen_imu = True
+                continue
+            if kind == "MAG" and m.get("I", 0) != inst:
+                continue
+            now = tuple(params.get(names[k], 0.0) for k in ("scale", "dia_x", "dia_y", "dia_z",
+                                                              "odi_x", "odi_y", "odi_z"))
+            if now != key:  # the correction parameters changed: recompute its inverse
+                key = now
+                d, scale = correction_matrix(params, inst)
+                d_inv = np.linalg.inv(d)
+            t = m["TimeUS"] * 1e-6
+            logged = np.array([m["MagX"], m["MagY"], m["MagZ"]], dtype=float)
+            mot = np.array([m.get("MOX", 0.0), m.get("MOY", 0.0), m.get("MOZ", 0.0)], dtype=float)
+            ofs = np.array([m["OfsX"], m["OfsY"], m["OfsZ"]], dtype=float)
+            raw = d_inv @ (logged - mot) / scale - ofs
+            chunk = out.add(t, raw, acc.at(t), gyr.at(t))
+            if chunk is not None:
+                stats.has_accel = stats.has_gyro = seen_imu
+                yield _imu(chunk, seen_imu)
     stats.has_accel = stats.has_gyro = seen_imu
     stats.log_calibration = {
         "source": "ardupilot", "instance": inst,
