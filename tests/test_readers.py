@@ -332,3 +332,23 @@ def test_csv_columns_flag(capsys, rec, tmp_path):
                        "t=time,mx=mag_x,my=mag_y,mz=mag_z")
     assert code == 0, err
     same_record(a, b)
+
+
+def test_px4_imu_falls_back_to_sensor_accel_and_gyro():
+    from types import SimpleNamespace as NS
+
+    from magsphere.readers import px4
+
+    ta = np.array([1_000_000, 1_010_000, 1_020_000])
+    accel = NS(name="sensor_accel", multi_id=0,
+               data={"timestamp_sample": ta, "timestamp": ta + 5, "x": np.array([0.1, 0.2, 0.3]),
+                     "y": np.zeros(3), "z": np.full(3, -9.8)})
+    tg = np.array([995_000, 1_015_000])
+    gyro = NS(name="sensor_gyro", multi_id=0,
+              data={"timestamp_sample": tg, "timestamp": tg, "x": np.array([1.0, 2.0]),
+                    "y": np.zeros(2), "z": np.zeros(2)})
+    t, a, g = px4._imu(NS(data_list=[accel, gyro]))
+    np.testing.assert_allclose(t, [1.0, 1.01, 1.02])
+    np.testing.assert_allclose(a[:, 0], [0.1, 0.2, 0.3])
+    np.testing.assert_allclose(g[:, 0], [1.0, 1.0, 2.0])  # the gyro held at each accel time
+    assert px4._imu(NS(data_list=[])) is None

@@ -15,10 +15,11 @@ The field (gauss) is read from, in this order of preference (``--topic`` forces 
     ``SENS_BOARD_ROT`` 0, or ``CAL_MAGn_ROT`` 0); otherwise a note says so. Power
     compensation (``CAL_MAGn_[XYZ]COMP``) is not undone (a note when non-zero).
 
-The accelerometer and gyro are ``sensor_combined`` (body FRD, m/s^2 and rad/s),
-held and paired with each field sample; a field sample with no IMU sample in the
-``IMU_HOLD_S`` before it is counted (``no_imu``) and skipped, as a CSV row
-without its accelerometer values is. The ``CAL_MAGn_*`` parameters of the
+The accelerometer and gyro are ``sensor_combined`` (body FRD, m/s^2 and rad/s;
+without it ``sensor_accel`` / ``sensor_gyro`` instance 0), held and paired with
+each field sample; a field sample with no IMU sample in the ``IMU_HOLD_S`` before
+it is counted (``no_imu``) and skipped, as a CSV row without its accelerometer
+values is. The ``CAL_MAGn_*`` parameters of the
 sensor are reported (``log_calibration``).
 
 pyulog reads the chosen topics of the whole file into memory (not a stream);
@@ -102,12 +103,42 @@ def _undo(field: np.ndarray, params: dict, n: int, st: LogStats) -> np.ndarray:
     return field @ np.linalg.inv(s).T + off
 
 
+def _imu(ulog: ULog) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """(t_s, accel, gyro) of ``sensor_combined``, else of ``sensor_accel`` and
+    ``sensor_gyro`` instance 0 (the gyro held at each accelerometer time)."""
+    comb = _dataset(ulog, "sensor_combined", 0)
+    if comb is not None and "accelerometer_m_s2[0]" in comb.data:
+        c = comb.data
+        ta = c["timestamp"].astype(np.int64)
+        if "accelerometer_timestamp_relative" in c:
+            rel = c["accelerometer_timestamp_relative"].astype(np.int64)
+            ta = ta + np.where(rel != _INVALID_REL, rel, 0)
+        acc = np.column_stack([c[f"accelerometer_m_s2[{i}]"] for i in range(3)]).astype(float)
+        gyr = np.column_stack([c[f"gyro_rad[{i}]"] for i in range(3)]).astype(float)
+        return ta * 1e-6, acc, gyr
+    sa, sg = _dataset(ulog, "sensor_accel", 0), _dataset(ulog, "sensor_gyro", 0)
+    if sa is None:
+        return None
+    ta = np.asarray(sa.data.get("timestamp_sample", sa.data["timestamp"]), dtype=np.int64) * 1e-6
+    acc = np.column_stack([sa.data[a] for a in "xyz"]).astype(float)
+    gyr = np.full_like(acc, np.nan)
+    if sg is not None:
+        tg = np.asarray(sg.data.get("timestamp_sample", sg.data["timestamp"]),
+                        dtype=np.int64) * 1e-6
+        g = np.column_stack([sg.data[a] for a in "xyz"]).astype(float)
+        k = np.searchsorted(tg, ta, side="right") - 1
+        ok = (k >= 0) & (ta - tg[np.maximum(k, 0)] <= IMU_HOLD_S)
+        gyr = np.where(ok[:, None], g[np.maximum(k, 0)], np.nan)
+    return ta, acc, gyr
+
+
 def read(path: str, stats: LogStats, opts: ReadOptions) -> Iterator[LogChunk]:
     if not os.path.isfile(path):
         raise LogFormatError(f"{path}: log file not found")
     topics = (opts.topic,) if opts.topic else _TOPICS
     try:
-        ulog = ULog(path, message_name_filter_list=list(set(topics) | {"sensor_combined"}))
+        ulog = ULog(path, message_name_filter_list=list(
+            set(topics) | {"sensor_combined", "sensor_accel", "sensor_gyro"}))
     except Exception as exc:  # pyulog raises several kinds for a file that is not a ULog
         raise LogFormatError(f"{path}: not a PX4 ULog file: {exc}") from None
     params = dict(ulog.initial_parameters)
@@ -141,16 +172,9 @@ def read(path: str, stats: LogStats, opts: ReadOptions) -> Iterator[LogChunk]:
         "parameters": {k: params[k] for k in sorted(params) if k.startswith(f"CAL_MAG{n}_")},
     }
     accel = gyro = None
-    comb = _dataset(ulog, "sensor_combined", 0)
-    if comb is not None and "accelerometer_m_s2[0]" in comb.data:
-        c = comb.data
-        ta = c["timestamp"].astype(np.int64)
-        if "accelerometer_timestamp_relative" in c:
-            rel = c["accelerometer_timestamp_relative"].astype(np.int64)
-            ta = ta + np.where(rel != _INVALID_REL, rel, 0)
-        ta = ta * 1e-6
-        acc = np.column_stack([c[f"accelerometer_m_s2[{i}]"] for i in range(3)]).astype(float)
-        gyr = np.column_stack([c[f"gyro_rad[{i}]"] for i in range(3)]).astype(float)
+    imu = _imu(ulog)
+    if imu is not None:
+        ta, acc, gyr = imu
         order = np.argsort(ta, kind="stable")
         ta, acc, gyr = ta[order], acc[order], gyr[order]
         idx = np.searchsorted(ta, t, side="right") - 1
