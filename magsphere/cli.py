@@ -124,8 +124,7 @@ def _stream_log(args: argparse.Namespace) -> tuple[LogStats, Iterator[LogChunk]]
         raise _UsageError(f"cannot read log: {path}: no usable samples") from None
     except (LogFormatError, OSError) as exc:
         raise _UsageError(f"cannot read log: {exc}") from None
-    for note in stats.notes:
-        _err(f"note: {note}")
+    _flush_notes(stats)
 
     def all_chunks() -> Iterator[LogChunk]:
         yield first
@@ -158,8 +157,17 @@ def _skipped_text(log: LogStats) -> str:
     return f"{log.rows_skipped} rows skipped ({detail}; first at lines {lines})"
 
 
+def _flush_notes(log: LogStats) -> None:
+    """The reader's notes so far on stderr (each once)."""
+    for note in log.notes:
+        _err(f"note: {note}")
+    log.notes.clear()
+
+
 def _order_note(log: LogStats) -> None:
-    """Out-of-order time stamps: kept in file order, and said (with where)."""
+    """Notes of the end of the reading; out-of-order time stamps: kept in file order,
+    and said (with where)."""
+    _flush_notes(log)
     if log.non_monotonic_t:
         where = ""
         if log.first_non_monotonic_lines:
