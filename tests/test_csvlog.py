@@ -189,9 +189,10 @@ def test_giant_line_memory_is_bounded(tmp_path):
         for _ in range(64):  # one 64 MB line
             fh.write(block)
         fh.write(",1,1\n2,1,1,1\n")
-    code = ("import resource, sys; from magsphere.csvlog import read_log; "
-            "d = read_log(sys.argv[1]); print(d.samples, d.skipped_by_reason, "
-            "resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
+    # the child's own peak (VmHWM): ru_maxrss would carry the parent's across fork + exec
+    code = ("import sys; from magsphere.csvlog import read_log; d = read_log(sys.argv[1]); "
+            "hwm = [ln for ln in open('/proc/self/status') if ln.startswith('VmHWM')][0]; "
+            "print(d.samples, repr(d.skipped_by_reason).replace(' ', ''), hwm.split()[1])")
     out = subprocess.run([sys.executable, "-c", code, str(p)], capture_output=True, text=True,
                          check=True).stdout.split()
     assert out[0] == "2" and "line_too_long" in out[1]
