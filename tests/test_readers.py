@@ -352,3 +352,21 @@ def test_px4_imu_falls_back_to_sensor_accel_and_gyro():
     np.testing.assert_allclose(a[:, 0], [0.1, 0.2, 0.3])
     np.testing.assert_allclose(g[:, 0], [1.0, 1.0, 2.0])  # the gyro held at each accel time
     assert px4._imu(NS(data_list=[])) is None
+
+
+def test_binary_formats_count_times_stepping_back(capsys, rec, tmp_path):
+    import can
+    from magsphere.online.types import MagSample
+    from magsphere.transport.can_io import CanCodec
+
+    codec = CanCodec()
+    t = 50.0 + np.arange(len(rec)) * 0.02
+    t[700] = t[650]  # one frame stamped in the past (with its own field)
+    log = tmp_path / "back.log"
+    with can.Logger(str(log)) as lg:
+        for i, ti in enumerate(t):
+            m = codec.encode_sample(MagSample(float(ti), i % 256, tuple(rec.raw[i])))
+            m.timestamp = float(ti)
+            lg.on_message_received(m)
+    code, _, err = fit(capsys, log, "--field-strength", F)
+    assert "1 samples have a time before the previous sample's" in err

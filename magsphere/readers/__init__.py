@@ -131,7 +131,8 @@ def open_log(path: str, options: ReadOptions | None = None) -> tuple[LogStats, I
 
 
 def _convert(chunks: Iterator[LogChunk], st: LogStats, opts: ReadOptions) -> Iterator[LogChunk]:
-    """Units, mount and repeated records, the same for every format."""
+    """Units, mount, repeated records and times stepping back (counted, kept in
+    order), the same for every format."""
     first = True
     mag_f = 1.0
     acc_f: float | None = 1.0
@@ -151,8 +152,11 @@ def _convert(chunks: Iterator[LogChunk], st: LogStats, opts: ReadOptions) -> Ite
                 if acc_f is None:
                     st.has_accel = False
         raw, acc, gyr, t = c.raw, c.accel, c.gyro, c.t_s
-        if st.format != "csv":  # the CSV reader refuses repeated rows itself, by line
+        if st.format != "csv":  # the CSV reader does these itself, with line numbers
             keep = _not_repeated(t, raw, last)
+            if t.shape[0]:
+                prev = last[0] if last is not None else -np.inf
+                st.non_monotonic_t += int(np.count_nonzero(np.diff(t, prepend=prev) < 0))
             if raw.shape[0]:
                 last = (float(t[-1]), *map(float, raw[-1]))
             n_dup = int(keep.size - np.count_nonzero(keep))
