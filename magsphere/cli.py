@@ -255,6 +255,8 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     config = _load_config(args.config)
     if args.output is not None:
         _check_output(args.output, args.file, "--output")
+    if args.plot is not None:
+        _check_output(args.plot, args.file, "--plot")
     log, chunks = _stream_log(args)
     field_strength, units = _field_settings(args)
     est = OnlineCalibrator(

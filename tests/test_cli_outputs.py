@@ -54,6 +54,8 @@ def test_replay_onto_its_own_input_is_refused(capsys, log, tmp_path):
     assert code == 2 and "--rerun-save" in err and copy.read_bytes() == before
     code, _, err = run(capsys, "fit", copy, "-o", copy)
     assert code == 2 and copy.read_bytes() == before
+    code, _, err = run(capsys, "fit", copy, "--plot", copy)
+    assert code == 2 and "--plot" in err and copy.read_bytes() == before
 
 
 def test_fit_output_through_a_symlink_keeps_the_link(capsys, log, tmp_path):
