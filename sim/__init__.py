@@ -54,7 +54,9 @@ __all__ = [
     "earth_field",
     "field_spread",
     "figure8",
+    "GyroSignal",
     "from_attitude",
+    "gyro_signal",
     "heading_error_deg",
     "hemisphere",
     "level_drive",
@@ -774,6 +776,84 @@ def concat(*recs: Recording, allow_distortion_change: bool = False) -> Recording
         disturbed=cat("disturbed"), offset_drift=cat("offset_drift"),
         scenario="+".join(r.scenario for r in recs),
     )
+
+
+# --------------------------------------------------------------------------- gyroscope
+
+
+@dataclass(frozen=True, eq=False)
+class GyroSignal:
+    """A simulated gyroscope along a recording's attitude (all arrays read-only).
+
+    Attributes
+    ----------
+    rate_clean : numpy.ndarray, shape (N, 3)
+        True body rate, rad/s, FRD: the constant rate that turns the attitude of
+        sample ``i - 1`` into that of sample ``i`` over one sample period
+        (``R_i = R_(i-1) Exp(w_i dt)``); row 0 repeats row 1.
+    rate : numpy.ndarray, shape (N, 3)
+        Measured rate ``rate_clean + bias + noise``, rad/s.
+    bias : numpy.ndarray, shape (N, 3)
+        Bias at each sample, rad/s (initial bias plus random walk).
+    noise_rad_s : float
+        Per-sample standard deviation of the white rate noise, rad/s.
+    """
+
+    rate_clean: np.ndarray
+    rate: np.ndarray
+    bias: np.ndarray
+    noise_rad_s: float
+
+    def __post_init__(self) -> None:
+        n = np.asarray(self.rate_clean).shape[0]
+        for name in ("rate_clean", "rate", "bias"):
+            object.__setattr__(self, name, _readonly(getattr(self, name), (n, 3)))
+
+
+def gyro_signal(rec: Recording, rng: np.random.Generator, *,
+                bias_sigma_rad_s: float = 0.01, noise_rad_s: float = 0.002,
+                bias_walk_rad_s_rt_s: float = 1e-4) -> GyroSignal:
+    """A MEMS-like gyroscope along ``rec``'s true attitude (``rec`` is not changed).
+
+    Only meaningful for smooth motions (figure-8, level drive, stationary): for
+    i.i.d. attitudes (tumble, hemisphere) the rate between samples is not physical.
+
+    Parameters
+    ----------
+    rec : Recording
+        Its ``roll_deg, pitch_deg, yaw_deg`` and ``t_s`` give the true rates.
+    rng : numpy.random.Generator
+        Source of the bias and noise (a separate generator keeps ``rec`` and the
+        other outputs of the simulator exactly as they were).
+    bias_sigma_rad_s : float
+        Initial bias per axis ~ N(0, bias_sigma_rad_s^2), rad/s (0.01 rad/s is
+        about 0.6 deg/s, a MEMS gyro after its turn-on calibration).
+    noise_rad_s : float
+        White noise per axis and sample, rad/s (0.002 at 50 Hz is a density of
+        about 0.016 deg/s/sqrt(Hz)).
+    bias_walk_rad_s_rt_s : float
+        Bias random walk, rad/s per sqrt(s).
+    """
+    n = len(rec)
+    if n < 2:
+        raise ValueError("a gyro signal needs at least two samples")
+    for name, v in (("bias_sigma_rad_s", bias_sigma_rad_s), ("noise_rad_s", noise_rad_s),
+                    ("bias_walk_rad_s_rt_s", bias_walk_rad_s_rt_s)):
+        if not (math.isfinite(v) and v >= 0):
+            raise ValueError(f"{name} must be >= 0, got {v!r}")
+    rot = _rotations(rec.roll_deg, rec.pitch_deg, rec.yaw_deg)
+    dt = np.diff(rec.t_s)
+    if not np.all(dt > 0):
+        raise ValueError("sample times must increase")
+    step = (rot[:-1].inv() * rot[1:]).as_rotvec()
+    clean = np.empty((n, 3))
+    clean[1:] = step / dt[:, None]
+    clean[0] = clean[1]
+    walk = np.zeros((n, 3))
+    walk[1:] = np.cumsum(rng.normal(0.0, 1.0, (n - 1, 3)) * np.sqrt(dt)[:, None], axis=0)
+    bias = rng.normal(0.0, bias_sigma_rad_s, 3) + bias_walk_rad_s_rt_s * walk
+    rate = clean + bias + rng.normal(0.0, noise_rad_s, (n, 3))
+    return GyroSignal(rate_clean=clean, rate=rate, bias=bias, noise_rad_s=float(noise_rad_s))
 
 
 # --------------------------------------------------------------------------- heading
