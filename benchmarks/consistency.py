@@ -60,6 +60,7 @@ from magsphere.online.types import Calibration, FitQuality, SeedModel  # noqa: E
 from magsphere.online.uncertainty import spread_from_calibrator  # noqa: E402
 from scipy.spatial.transform import Rotation  # noqa: E402
 
+from benchmarks import accuracy  # noqa: E402
 from benchmarks._common import machine_line, median, pinning_warning, table  # noqa: E402
 from magsphere import sim  # noqa: E402
 
@@ -141,10 +142,8 @@ SCENARIOS = (
              6000, True, True, lambda r, n: _bursts(_level(r, n), r), exact=True),
     Scenario("disturbed_exact", "disturbed drive (accel), exact calibration", 6000, True,
              False, lambda r, n: _bursts(_level(r, n), r), exact=True),
-    Scenario("drift", "slow drift, figure-8 (accel)", 6000, True, False,
-             lambda r, n: sim.add_offset_drift(
-                 sim.figure8(n, r, distortion=sim.Distortion.random(r, F_UT),
-                             noise_rel=NOISE_REL, cycles=10), 0.002 * F_UT)),
+    Scenario("drift", "offset drift 0.2 F/h, tumble at 10 Hz, 20 min (accel)", 12000, True,
+             False, lambda r, n: accuracy._drift(r, n)),
     Scenario("spikes", "tumble + 1 % spikes (accel)", 3000, True, False,
              lambda r, n: sim.add_spikes(
                  sim.tumble(n, r, distortion=sim.Distortion.random(r, F_UT),
@@ -203,10 +202,15 @@ class _Fixed:
 
 def run_stage(t: np.ndarray, raw: np.ndarray, accel: np.ndarray | None,
               gyro: np.ndarray | None, *, field_strength: float, config: OutputStageConfig,
-              with_fusion: bool = False, fixed: Calibration | None = None
-              ) -> tuple[list, int, float, list | None]:
-    """(estimates, first-acceptance index or -1, s/sample, Fusion rotations or None)."""
-    est = OnlineCalibrator(field_strength=field_strength) if fixed is None else _Fixed(fixed)
+              with_fusion: bool = False, fixed: Calibration | None = None,
+              initial: Calibration | None = None) -> tuple[list, int, float, list | None]:
+    """(estimates, first-acceptance index or -1, s/sample, Fusion rotations or None).
+
+    fixed: a calibration used throughout instead of the OnlineCalibrator's;
+    initial: the OnlineCalibrator's warm start (in force at once, refined online).
+    """
+    est = (OnlineCalibrator(field_strength=field_strength, initial=initial) if fixed is None
+           else _Fixed(fixed))
     stage = HeadingOutputStage(config)
     seen = None
     first = -1
@@ -221,7 +225,7 @@ def run_stage(t: np.ndarray, raw: np.ndarray, accel: np.ndarray | None,
         cal = est.calibration
         if cal is not seen:
             spread = None
-            if cal is not None and fixed is None:
+            if cal is not None and fixed is None and cal is not initial:
                 spread = spread_from_calibrator(est, cal)
             stage.set_calibration(cal, spread)
             seen = cal
@@ -365,11 +369,26 @@ def broad_heading_error(r_est: Rotation, r_true: Rotation) -> np.ndarray:
     return np.degrees(2.0 * np.arctan2(np.abs(q[:, 2]), np.abs(q[:, 3])))
 
 
+def broad_calibration(field_ut: float) -> Calibration:
+    """BROAD's own calibration (its field is published calibrated): identity, F given.
+
+    The heading uncertainty it is stated with (1 deg) is this benchmark's choice,
+    from SOURCE.md's "sphere-fit centres within about 2 uT" over a horizontal
+    field of about 16 uT, taken as a 2-sigma bound; the alignment is the identity
+    with 0.5 deg per axis.
+    """
+    return Calibration(np.zeros(3), np.eye(3), field_ut, "uT", "symmetric",
+                       SeedModel(1.0, 1.0, 1.0, 0.0, 0.0, 0.0),
+                       FitQuality(1000, 1.0, 0.01, 1.0, True), heading_uncertainty_deg=1.0,
+                       alignment=np.eye(3),
+                       extra={"alignment": {"sigma_deg": [0.5, 0.5, 0.5], "dip_deg": None}})
+
+
 def broad_table(limit: int | None) -> str | None:
     if not BROAD_DIR.is_dir():
         return None
-    headers = ["trial", "part", "samples", "heading RMS deg", "median sigma deg",
-               "coverage 1.96s", "mean NEES", "flag>3s", "Fusion RMS deg",
+    headers = ["trial", "start", "part", "samples", "with heading", "heading RMS deg",
+               "median sigma deg", "coverage 1.96s", "mean NEES", "flag>3s", "Fusion RMS deg",
                "Madgwick common/best", "Mahony common/best"]
     rows = []
     for trial, (field, mc, mb, hc, hb) in BROAD_TRIALS.items():
@@ -379,37 +398,42 @@ def broad_table(limit: int | None) -> str | None:
         raw = np.column_stack([d["mx"], d["my"], d["mz"]])[:n]
         acc = np.column_stack([d["ax"], d["ay"], d["az"]])[:n]
         gyr = np.column_stack([d["gx"], d["gy"], d["gz"]])[:n]
-        out, first, _, fus = run_stage(d["t"][:n], raw, acc, gyr, field_strength=field,
-                                       config=OutputStageConfig(), with_fusion=True)
-        ok = np.isfinite(tr["heading_deg"][:n])
-        ok &= np.array([o.heading_deg is not None for o in out])
-        move = (tr["movement"][:n] == 1) & ok
-        r_true = Rotation.from_euler("ZYX", np.column_stack(
-            [tr["heading_deg"], tr["pitch_deg"], tr["roll_deg"]])[:n][ok], degrees=True)
-        est = np.array([[o.heading_deg or 0.0, o.pitch_deg, o.roll_deg] for o in out])[ok]
-        r_est = Rotation.from_euler("ZYX", est, degrees=True)
-        err = np.full(n, math.nan)
-        err[ok] = broad_heading_error(r_est, r_true)
-        fus_err = np.full(n, math.nan)
-        q = np.array(fus)[ok]
-        qok = np.all(np.isfinite(q), axis=1)
-        fe = np.full(q.shape[0], math.nan)
-        fe[qok] = broad_heading_error(Rotation.from_quat(q[qok][:, [1, 2, 3, 0]]), r_true[qok])
-        fus_err[ok] = fe
-        _, s, flagged = _arrays(out)
+        truth_ok = np.isfinite(tr["heading_deg"][:n])
+        move_all = (tr["movement"][:n] == 1) & truth_ok
+        r_true_all = Rotation.from_euler("ZYX", np.column_stack(
+            [tr["heading_deg"], tr["pitch_deg"], tr["roll_deg"]])[:n][truth_ok], degrees=True)
         dev = tr["field_dev_uT"][:n]
         disturbed_truth = np.isfinite(dev) & (dev > 0.1 * field)
-        for part, mask in (("movement, clean", move & ~disturbed_truth),
-                           ("movement, disturbed", move & disturbed_truth)):
-            sc = score(err, s, flagged, mask)
-            if not sc:
-                continue
-            fr = f"{np.sqrt(np.nanmean(fus_err[mask] ** 2)):.2f}"
-            rows.append([trial, part, sc["n"], *_cells(sc), fr, f"{mc} / {mb}", f"{hc} / {hb}"])
-        sc = score(err, s, flagged, move)
-        fr = f"{np.sqrt(np.nanmean(fus_err[move] ** 2)):.2f}"
-        rows.append([trial, "movement, all (BROAD's score)", sc["n"], *_cells(sc), fr,
-                     f"{mc} / {mb}", f"{hc} / {hb}"])
+        for start, initial in (("cold", None), ("warm (BROAD's calibration)",
+                                                broad_calibration(field))):
+            out, _, _, fus = run_stage(d["t"][:n], raw, acc, gyr, field_strength=field,
+                                       config=OutputStageConfig(), with_fusion=True,
+                                       initial=initial)
+            has = np.array([o.heading_deg is not None for o in out])
+            est = np.array([[o.heading_deg or 0.0, o.pitch_deg, o.roll_deg] for o in out])
+            err = np.full(n, math.nan)
+            err[truth_ok] = broad_heading_error(
+                Rotation.from_euler("ZYX", est[truth_ok], degrees=True), r_true_all)
+            err[~has] = math.nan
+            q = np.array(fus)
+            qok = np.all(np.isfinite(q), axis=1) & truth_ok
+            fus_err = np.full(n, math.nan)
+            fe = np.full(int(truth_ok.sum()), math.nan)
+            sel = qok[truth_ok]
+            fe[sel] = broad_heading_error(Rotation.from_quat(q[qok][:, [1, 2, 3, 0]]),
+                                          r_true_all[sel])
+            fus_err[truth_ok] = fe
+            _, s, flagged = _arrays(out)
+            for part, mask in (("clean", move_all & ~disturbed_truth),
+                               ("disturbed (dev > 10 % F)", move_all & disturbed_truth),
+                               ("all (BROAD's score)", move_all)):
+                sc = score(err, s, flagged, mask)
+                if not sc:
+                    continue
+                with_h = f"{np.mean(has[mask]):.2f}"
+                fr = f"{np.sqrt(np.nanmean(fus_err[mask] ** 2)):.2f}"
+                rows.append([trial, start, part, sc["n"], with_h, *_cells(sc), fr,
+                             f"{mc} / {mb}", f"{hc} / {hb}"])
     return table(headers, rows)
 
 

@@ -50,12 +50,19 @@ def skew(v: np.ndarray) -> np.ndarray:
 
 def _exp_so3(phi: np.ndarray) -> np.ndarray:
     """Rotation matrix of the rotation vector ``phi`` (rad), Rodrigues' formula."""
-    angle = math.sqrt(float(phi @ phi))
-    k = skew(phi)
-    if angle < 1e-8:
-        return np.eye(3) + k + 0.5 * (k @ k)
-    return (np.eye(3) + (math.sin(angle) / angle) * k
-            + ((1.0 - math.cos(angle)) / (angle * angle)) * (k @ k))
+    x, y, z = float(phi[0]), float(phi[1]), float(phi[2])
+    a2 = x * x + y * y + z * z
+    if a2 < 1e-16:
+        s, c = 1.0, 0.5  # sin(a)/a and (1 - cos a)/a^2 to second order
+    else:
+        a = math.sqrt(a2)
+        s, c = math.sin(a) / a, (1.0 - math.cos(a)) / a2
+    xx, yy, zz, xy, xz, yz = x * x, y * y, z * z, x * y, x * z, y * z
+    return np.array([
+        [1.0 - c * (yy + zz), c * xy - s * z, c * xz + s * y],
+        [c * xy + s * z, 1.0 - c * (xx + zz), c * yz - s * x],
+        [c * xz - s * y, c * yz + s * x, 1.0 - c * (xx + yy)],
+    ])
 
 
 def euler_zyx_rad(r: np.ndarray) -> tuple[float, float, float]:
@@ -116,6 +123,9 @@ class AttitudeFilter:
         self.initialised = False
         self._a_w = np.array([0.0, 0.0, -GRAVITY_M_S2])
         self._eye3 = np.eye(3)
+        self._f = np.eye(6)  # reused transition and noise matrices (hot path)
+        self._q = np.zeros((6, 6))
+        self._skew_a_w = skew(self._a_w)
 
     # ------------------------------------------------------------ set-up
     def initialise(self, roll: float, pitch: float, heading: float, *, tilt_sigma: float,
@@ -149,11 +159,13 @@ class AttitudeFilter:
         cfg = self.config
         w = np.asarray(gyro_rad_s, dtype=float) - self.bias
         r = self.rotation
-        f = np.eye(6)
-        f[0:3, 3:6] = -r * dt_s
-        q = np.zeros((6, 6))
-        q[0:3, 0:3] = self._eye3 * (cfg.gyro_noise_rad_s_rt_hz**2 * dt_s)
-        q[3:6, 3:6] = self._eye3 * (cfg.gyro_bias_walk_rad_s_rt_s**2 * dt_s)
+        f = self._f
+        f[0:3, 3:6] = r * (-dt_s)
+        q = self._q
+        qa = cfg.gyro_noise_rad_s_rt_hz**2 * dt_s
+        qb = cfg.gyro_bias_walk_rad_s_rt_s**2 * dt_s
+        q[0, 0] = q[1, 1] = q[2, 2] = qa
+        q[3, 3] = q[4, 4] = q[5, 5] = qb
         self._kf.predict(F=f, Q=q)
         r = r @ _exp_so3(w * dt_s)
         # re-orthonormalise (cheap polar step) so rounding never builds up
@@ -168,7 +180,7 @@ class AttitudeFilter:
         r = self.rotation
         z = np.asarray(accel_m_s2, dtype=float) - r.T @ self._a_w
         h = np.zeros((3, 6))
-        h[:, 0:3] = r.T @ skew(self._a_w)
+        h[:, 0:3] = r.T @ self._skew_a_w
         return self._update(z.reshape(3, 1), h, np.eye(3) * sigma_m_s2**2)
 
     def heading_innovation(self, field_body: np.ndarray) -> tuple[float, np.ndarray]:

@@ -106,10 +106,14 @@ class OutputStageConfig:
     level_tilt_sigma_deg: float = 5.0
     #: Accelerometer white noise per axis (1 sigma), m/s^2 (set it for the sensor).
     accel_noise_m_s2: float = 0.03
-    #: Dynamic-acceleration inflation: the tilt sigma grows by this factor times
-    #: | |f| - g | / g (rad) (a factor above 1, since |f| - g sees only the part
-    #: of the acceleration along gravity).
-    accel_dynamic_factor: float = 2.0
+    #: Dynamic-acceleration inflation. | |f| - g | sees an acceleration across
+    #: gravity only at second order: the acceleration a_h that, across g, changes
+    #: |f| by delta is sqrt(2 g delta + delta^2), and it tilts f by atan(a_h / g).
+    #: delta is taken after subtracting ``accel_noise_sigmas`` noise sigmas; the
+    #: tilt sigma gets this factor times atan(a_h / g).
+    accel_dynamic_factor: float = 1.0
+    #: Noise sigmas subtracted from | |f| - g | before it counts as acceleration.
+    accel_noise_sigmas: float = 2.0
     #: Jerk inflation: the tilt sigma grows by this factor times | |f_k| - |f_(k-1)| | / g
     #: (rad); the change of the magnitude, since a rotation alone turns f.
     accel_jerk_factor: float = 1.0
@@ -153,7 +157,8 @@ class OutputStageConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"output.{name}: must be a positive number, got {v!r}")
-        for name in ("accel_dynamic_factor", "accel_jerk_factor", "disturbance_inflation"):
+        for name in ("accel_dynamic_factor", "accel_jerk_factor", "disturbance_inflation",
+                     "accel_noise_sigmas"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"output.{name}: must be a number >= 0, got {v!r}")
@@ -304,6 +309,11 @@ class HeadingOutputStage:
         a = cal.alignment
         c = m if a is None else a.T @ m
         s_cal = self._spread.covariance(c)
+        if self._spread.d.shape[0] == 0 and cal.heading_uncertainty_deg is not None:
+            # no spread (e.g. a calibration loaded from a record): its per-calibration
+            # heading uncertainty stands in, as a field error across the horizontal field
+            h_sig = math.radians(cal.heading_uncertainty_deg) * math.hypot(float(c[0]), float(c[1]))
+            s_cal = np.diag([h_sig * h_sig, h_sig * h_sig, 0.0])
         dip_ref = self._reference_dip_deg()
         s_cal = s_cal + restricted_covariance(
             cal, c, cfg.default_inclination_deg if dip_ref is None else dip_ref,
@@ -364,7 +374,8 @@ class HeadingOutputStage:
         if f is not None:
             dyn = abs(float(np.linalg.norm(f)) - GRAVITY_M_S2)
             if dyn <= cfg.accel_gravity_gate_m_s2 and jerk <= cfg.accel_jerk_gate_m_s2:
-                sig = math.sqrt(cfg.accel_noise_m_s2**2 + (cfg.accel_dynamic_factor * dyn) ** 2
+                a_h = cfg.accel_dynamic_factor * self._across_g(dyn)
+                sig = math.sqrt(cfg.accel_noise_m_s2**2 + a_h * a_h
                                 + (cfg.accel_jerk_factor * jerk) ** 2)
                 filt.update_accel(f, sig)
         heading, pitch, roll = filt.euler()
@@ -434,9 +445,15 @@ class HeadingOutputStage:
         if f is None:
             return math.radians(cfg.level_tilt_sigma_deg)
         dyn = abs(float(np.linalg.norm(f)) - GRAVITY_M_S2)
-        s = math.sqrt(cfg.accel_noise_m_s2**2 + (cfg.accel_dynamic_factor * dyn) ** 2
-                      + (cfg.accel_jerk_factor * jerk) ** 2) / GRAVITY_M_S2
+        t_dyn = cfg.accel_dynamic_factor * math.atan2(self._across_g(dyn), GRAVITY_M_S2)
+        s = math.sqrt((cfg.accel_noise_m_s2 / GRAVITY_M_S2) ** 2 + t_dyn * t_dyn
+                      + (cfg.accel_jerk_factor * jerk / GRAVITY_M_S2) ** 2)
         return min(s, math.pi / 2)
+
+    def _across_g(self, dyn_m_s2: float) -> float:
+        """The acceleration across gravity (m/s^2) that changes |f| by dyn_m_s2, less noise."""
+        d = max(dyn_m_s2 - self.config.accel_noise_sigmas * self.config.accel_noise_m_s2, 0.0)
+        return math.sqrt(2.0 * GRAVITY_M_S2 * d + d * d)
 
     def _learn_dip(self, m: np.ndarray, down: np.ndarray, dyn_m_s2: float) -> None:
         if self._dip_n >= self.config.dip_learn_samples or dyn_m_s2 > 0.2:
