@@ -387,7 +387,7 @@ def broad_calibration(field_ut: float) -> Calibration:
 def broad_table(limit: int | None) -> str | None:
     if not BROAD_DIR.is_dir():
         return None
-    headers = ["trial", "start", "part", "samples", "with heading", "heading RMS deg",
+    headers = ["trial", "calibration", "part", "samples", "with heading", "heading RMS deg",
                "median sigma deg", "coverage 1.96s", "mean NEES", "flag>3s", "Fusion RMS deg",
                "Madgwick common/best", "Mahony common/best"]
     rows = []
@@ -404,11 +404,13 @@ def broad_table(limit: int | None) -> str | None:
             [tr["heading_deg"], tr["pitch_deg"], tr["roll_deg"]])[:n][truth_ok], degrees=True)
         dev = tr["field_dev_uT"][:n]
         disturbed_truth = np.isfinite(dev) & (dev > 0.1 * field)
-        for start, initial in (("cold", None), ("warm (BROAD's calibration)",
-                                                broad_calibration(field))):
+        for start, initial, fixed in (
+                ("BROAD's calibration, fixed", None, broad_calibration(field)),
+                ("online, cold", None, None),
+                ("online, warm from BROAD's", broad_calibration(field), None)):
             out, _, _, fus = run_stage(d["t"][:n], raw, acc, gyr, field_strength=field,
                                        config=OutputStageConfig(), with_fusion=True,
-                                       initial=initial)
+                                       initial=initial, fixed=fixed)
             has = np.array([o.heading_deg is not None for o in out])
             est = np.array([[o.heading_deg or 0.0, o.pitch_deg, o.roll_deg] for o in out])
             err = np.full(n, math.nan)

@@ -85,6 +85,10 @@ class AttitudeConfig:
     #: safe side (0.1 deg/s/sqrt(Hz)) so an unknown gyro does not make the filter
     #: overconfident.
     gyro_noise_rad_s_rt_hz: float = 2e-3
+    #: Gyro scale-factor (and cross-axis) error, relative, 1 sigma: integrating a
+    #: rate w for dt leaves an attitude error of about this times |w| dt (a MEMS
+    #: gyro: 0.5-2 %; it dominates the drift under fast rotation).
+    gyro_scale_sigma_rel: float = 0.02
     #: Random walk of the gyro bias, rad/s per sqrt(s).
     gyro_bias_walk_rad_s_rt_s: float = 2e-4
     #: Initial 1-sigma of the gyro bias, rad/s (about 1.1 deg/s).
@@ -97,7 +101,7 @@ class AttitudeConfig:
     accel_noise_m_s2: float = 0.05
 
     def __post_init__(self) -> None:
-        for name in ("gyro_noise_rad_s_rt_hz", "gyro_bias_walk_rad_s_rt_s",
+        for name in ("gyro_noise_rad_s_rt_hz", "gyro_bias_walk_rad_s_rt_s", "gyro_scale_sigma_rel",
                      "initial_bias_sigma_rad_s", "initial_tilt_sigma_deg",
                      "initial_level_sigma_deg", "accel_noise_m_s2"):
             v = getattr(self, name)
@@ -162,7 +166,8 @@ class AttitudeFilter:
         f = self._f
         f[0:3, 3:6] = r * (-dt_s)
         q = self._q
-        qa = cfg.gyro_noise_rad_s_rt_hz**2 * dt_s
+        turn = cfg.gyro_scale_sigma_rel * math.sqrt(float(w @ w)) * dt_s
+        qa = cfg.gyro_noise_rad_s_rt_hz**2 * dt_s + turn * turn
         qb = cfg.gyro_bias_walk_rad_s_rt_s**2 * dt_s
         q[0, 0] = q[1, 1] = q[2, 2] = qa
         q[3, 3] = q[4, 4] = q[5, 5] = qb
@@ -175,13 +180,25 @@ class AttitudeFilter:
         """Without a gyro: random-walk the attitude by sigma_rad per sqrt(s)."""
         self._kf.P[0:3, 0:3] += self._eye3 * (sigma_rad**2 * max(dt_s, 0.0))
 
-    def update_accel(self, accel_m_s2: np.ndarray, sigma_m_s2: float) -> float:
-        """Fuse a specific force (m/s^2, FRD) taken as gravity; returns its NEES."""
+    def update_accel(self, accel_m_s2: np.ndarray, sigma_m_s2: float,
+                     gate_nees: float = math.inf) -> bool:
+        """Fuse a specific force (m/s^2, FRD) taken as gravity.
+
+        Skipped (returns False) when its NEES against the prediction exceeds
+        ``gate_nees``: an acceleration across gravity the tilt's covariance cannot
+        explain (it leaves |f| nearly unchanged, so only this test sees it).
+        """
         r = self.rotation
         z = np.asarray(accel_m_s2, dtype=float) - r.T @ self._a_w
         h = np.zeros((3, 6))
         h[:, 0:3] = r.T @ self._skew_a_w
-        return self._update(z.reshape(3, 1), h, np.eye(3) * sigma_m_s2**2)
+        rm = np.eye(3) * sigma_m_s2**2
+        if math.isfinite(gate_nees):
+            s = h @ self._kf.P @ h.T + rm
+            if float(z @ np.linalg.solve(s, z)) > gate_nees:
+                return False
+        self._update(z.reshape(3, 1), h, rm)
+        return True
 
     def heading_innovation(self, field_body: np.ndarray) -> tuple[float, np.ndarray]:
         """(azimuth of the field in the world (rad), its H row (1, 6)) at the nominal attitude.

@@ -121,6 +121,13 @@ class OutputStageConfig:
     accel_gravity_gate_m_s2: float = 0.5
     #: ... and the change of |f| from the previous sample is below this, m/s^2.
     accel_jerk_gate_m_s2: float = 1.0
+    #: Distance of the accelerometer from the centre of rotation, m (1 sigma):
+    #: turning at w (rad/s) with angular acceleration dw/dt, it senses about
+    #: |w|^2 r + |dw/dt| r besides gravity; that goes into the noise of the update.
+    accel_lever_arm_m: float = 0.05
+    #: With a gyro, the accelerometer is fused only when its NEES (3 degrees of
+    #: freedom) against the predicted gravity is below this (16.3: 99.9 %).
+    accel_gate_nees: float = 16.3
     #: Without an estimated alignment, 1-sigma misalignment per axis of the
     #: magnetometer to the body, deg.
     unaligned_sigma_deg: float = 1.0
@@ -134,6 +141,13 @@ class OutputStageConfig:
     magnitude_gate_sigmas: float = 4.0
     #: ... and this fraction of F (calibration and model error floor), relative.
     magnitude_gate_floor_rel: float = 0.02
+    #: With a gyro, the innovation against the gyro-propagated heading is the
+    #: primary check; the magnitude check's floor is then this (relative): a
+    #: local field that differs by a few % without turning the heading is not
+    #: worth coasting on the gyro for.
+    gyro_magnitude_floor_rel: float = 0.05
+    #: ... and the dip check's floor, deg.
+    gyro_dip_floor_deg: float = 5.0
     #: Dip check: flagged when the dip is off by more than this many sigma ...
     dip_gate_sigmas: float = 4.0
     #: ... and more than this, deg.
@@ -153,7 +167,9 @@ class OutputStageConfig:
         for name in ("level_tilt_sigma_deg", "accel_noise_m_s2", "accel_gravity_gate_m_s2",
                      "accel_jerk_gate_m_s2", "unaligned_sigma_deg", "magnitude_gate_sigmas",
                      "magnitude_gate_floor_rel", "dip_gate_sigmas", "dip_gate_floor_deg",
-                     "innovation_gate_sigmas", "max_coast_s", "restricted_soft_iron_sigma_rel"):
+                     "innovation_gate_sigmas", "max_coast_s", "restricted_soft_iron_sigma_rel",
+                     "gyro_magnitude_floor_rel", "gyro_dip_floor_deg", "accel_gate_nees",
+                     "accel_lever_arm_m"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"output.{name}: must be a positive number, got {v!r}")
@@ -241,6 +257,7 @@ class HeadingOutputStage:
         self._dip_n = 0
         self._coast_since: float | None = None
         self._new_calibration = False
+        self._last_gyro: np.ndarray | None = None
         self.n_disturbed = 0
         self.n_coast_resets = 0
 
@@ -325,7 +342,10 @@ class HeadingOutputStage:
         s_sys = s_cal + s_al
         # ---- attitude
         if use_gyro:
-            return self._gyro_sample(t_s, m, f, jerk, s_cal, s_al, s_sys, sigma_n, f_strength)
+            est = self._gyro_sample(t_s, m, f, jerk, s_cal, s_al, s_sys, sigma_n, f_strength,
+                                    gyro, dt)
+            self._last_gyro = np.asarray(gyro, dtype=float)
+            return est
         roll, pitch = self._tilt(f)
         sig_tilt = self._tilt_sigma(f, jerk)
         psi, g_m, g_r, g_p, h_h = heading_gradient(m, roll, pitch)
@@ -360,7 +380,7 @@ class HeadingOutputStage:
     # ------------------------------------------------------------ gyro path
     def _gyro_sample(self, t_s: float, m: np.ndarray, f: np.ndarray | None, jerk: float,
                      s_cal: np.ndarray, s_al: np.ndarray, s_sys: np.ndarray, sigma_n: float,
-                     f_strength: float) -> HeadingEstimate:
+                     f_strength: float, gyro_rad_s: np.ndarray, dt: float) -> HeadingEstimate:
         cfg = self.config
         filt = self._filter
         if not filt.initialised:
@@ -375,9 +395,14 @@ class HeadingOutputStage:
             dyn = abs(float(np.linalg.norm(f)) - GRAVITY_M_S2)
             if dyn <= cfg.accel_gravity_gate_m_s2 and jerk <= cfg.accel_jerk_gate_m_s2:
                 a_h = cfg.accel_dynamic_factor * self._across_g(dyn)
-                sig = math.sqrt(cfg.accel_noise_m_s2**2 + a_h * a_h
+                w = np.asarray(gyro_rad_s, dtype=float)
+                w2 = float(w @ w)
+                dw = 0.0 if self._last_gyro is None or dt <= 0 else float(
+                    np.linalg.norm(w - self._last_gyro)) / dt
+                a_rot = cfg.accel_lever_arm_m * (w2 + dw)
+                sig = math.sqrt(cfg.accel_noise_m_s2**2 + a_h * a_h + a_rot * a_rot
                                 + (cfg.accel_jerk_factor * jerk) ** 2)
-                filt.update_accel(f, sig)
+                filt.update_accel(f, sig, cfg.accel_gate_nees)
         heading, pitch, roll = filt.euler()
         r = filt.rotation
         down = r[2, :]  # world z (down) in body axes
@@ -385,7 +410,8 @@ class HeadingOutputStage:
         tilt_var = 0.5 * float(p[0, 0] + p[1, 1])
         _, g_m, _, _, h_h = heading_gradient(m, roll, pitch)
         var_white = sigma_n**2 * float(g_m @ g_m)
-        reason, excess = self._check(m, down, sigma_n, s_sys, f_strength, math.sqrt(tilt_var))
+        reason, excess = self._check(m, down, sigma_n, s_sys, f_strength, math.sqrt(tilt_var),
+                                     gyro=True)
         # magnetometer heading: innovation check against the gyro-propagated heading
         phi, h = filt.heading_innovation(m)
         var_sys = float(g_m @ s_sys @ g_m)
@@ -464,14 +490,17 @@ class HeadingOutputStage:
             self._dip_n += 1
 
     def _check(self, m: np.ndarray, down: np.ndarray | None, sigma_n: float, s_sys: np.ndarray,
-               f_strength: float, tilt_sigma: float) -> tuple[DisturbanceReason, float]:
-        """(reason, lower bound of the disturbing field in the unit of F)."""
+               f_strength: float, tilt_sigma: float, gyro: bool = False
+               ) -> tuple[DisturbanceReason, float]:
+        """(reason, size of the disturbing field the check implies, in the unit of F)."""
         cfg = self.config
+        mag_floor = cfg.gyro_magnitude_floor_rel if gyro else cfg.magnitude_gate_floor_rel
+        dip_floor = cfg.gyro_dip_floor_deg if gyro else cfg.dip_gate_floor_deg
         norm = float(np.linalg.norm(m))
         u = m / max(norm, 1e-300)
         sig_mag = math.sqrt(sigma_n**2 + float(u @ s_sys @ u))
         dev = abs(norm - f_strength)
-        gate = max(cfg.magnitude_gate_sigmas * sig_mag, cfg.magnitude_gate_floor_rel * f_strength)
+        gate = max(cfg.magnitude_gate_sigmas * sig_mag, mag_floor * f_strength)
         if dev > gate:
             # the disturbance that, across the field, changes |m| by dev: the one
             # that turns the heading most for the observed magnitude change
@@ -480,7 +509,7 @@ class HeadingOutputStage:
         if down is not None and dip_ref is not None and norm > 0:
             dip = math.degrees(math.asin(max(-1.0, min(1.0, float(m @ down) / norm))))
             sig_dip = math.degrees(math.hypot(tilt_sigma, sig_mag / norm))
-            gate_dip = max(cfg.dip_gate_sigmas * sig_dip, cfg.dip_gate_floor_deg)
+            gate_dip = max(cfg.dip_gate_sigmas * sig_dip, dip_floor)
             err = abs(dip - dip_ref)
             if err > gate_dip:
                 return DisturbanceReason.DIP, norm * math.tan(math.radians(min(err, 80.0)))
