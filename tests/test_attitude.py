@@ -11,6 +11,7 @@ disturbed sample published as clean.
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -257,3 +258,39 @@ def test_config_rejects_a_threshold_without_meaning():
         OutputStageConfig(magnitude_gate_sigmas=0.0)
     with pytest.raises(ValueError, match="gyro_noise_rad_s_rt_hz"):
         AttitudeConfig(gyro_noise_rad_s_rt_hz=-1.0)
+
+
+# ------------------------------------------------------------------ real motion (BROAD)
+BROAD = Path(__file__).resolve().parents[2] / "shared" / "data" / "broad_laidig2021"
+
+
+@pytest.mark.skipif(not BROAD.is_dir(), reason="BROAD data (../shared/data) not present")
+def test_broad_magnet_trial_heading_beats_the_published_madgwick_figure():
+    """Issue 12 #4: on real motion the accelerometer-tilt compass was tens of degrees off.
+
+    Trial 30 (a magnet near the path), its first 25 000 rows, BROAD's own
+    calibration: BROAD's heading error over its movement phase is below its
+    published Madgwick 'common' figure (1.81 deg) and the sigma covers it.
+    """
+    from benchmarks import consistency as C
+
+    trial = "30_disturbed_stationary_magnet_C"
+    d = C._read_csv(BROAD / f"{trial}.csv")
+    tr = C._read_csv(BROAD / f"{trial}_truth.csv")
+    n = 25000
+    field = C.BROAD_TRIALS[trial][0]
+    st = HeadingOutputStage()
+    st.set_calibration(C.broad_calibration(field))
+    raw = np.column_stack([d["mx"], d["my"], d["mz"]])
+    acc = np.column_stack([d["ax"], d["ay"], d["az"]])
+    gyr = np.column_stack([d["gx"], d["gy"], d["gz"]])
+    out = [st.update(float(d["t"][i]), raw[i], acc[i], gyr[i]) for i in range(n)]
+    euler = np.column_stack([tr["heading_deg"], tr["pitch_deg"], tr["roll_deg"]])[:n]
+    move = (tr["movement"][:n] == 1) & np.all(np.isfinite(euler), axis=1)
+    est = np.array([[o.heading_deg, o.pitch_deg, o.roll_deg] for o in out])[move]
+    err = C.broad_heading_error(Rotation.from_euler("ZYX", est, degrees=True),
+                                Rotation.from_euler("ZYX", euler[move], degrees=True))
+    sig = np.array([o.uncertainty_deg for o in out])[move]
+    assert move.sum() > 10000
+    assert np.sqrt(np.mean(err**2)) < 1.81
+    assert np.mean(err <= 1.96 * sig) >= 0.9
