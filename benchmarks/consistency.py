@@ -84,6 +84,10 @@ GYRO_NOISE_RAD_S = 0.002
 GYRO_WALK_RAD_S_RT_S = 1e-4
 #: The stage's settings for the simulated sensors, as a user would set them from
 #: the data sheets (the simulator's noise figures).
+#: The gyro's scale-factor term and the accelerometer's lever arm keep their
+#: defaults (2 %, 5 cm; the simulator has neither): with them near zero the
+#: filter gets over-confident and, after a calibration change on a figure-8,
+#: seed 0 locks out for ~15 s (measured: 1.34 deg RMS, coverage 0.82).
 SIM_STAGE = OutputStageConfig(
     attitude=AttitudeConfig(gyro_noise_rad_s_rt_hz=GYRO_NOISE_RAD_S / math.sqrt(RATE_HZ),
                             gyro_bias_walk_rad_s_rt_s=GYRO_WALK_RAD_S_RT_S,
