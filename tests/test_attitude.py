@@ -32,10 +32,14 @@ from magsphere import sim
 F = 50.0
 RATE = 50.0
 GYRO_NOISE = 0.002
+#: The simulated sensors' figures (the simulator has no gyro scale error and no
+#: lever arm: small values for those).
 CFG = OutputStageConfig(
     attitude=AttitudeConfig(gyro_noise_rad_s_rt_hz=GYRO_NOISE / math.sqrt(RATE),
-                            gyro_bias_walk_rad_s_rt_s=1e-4, accel_noise_m_s2=0.02),
+                            gyro_bias_walk_rad_s_rt_s=1e-4, gyro_scale_sigma_rel=2e-3,
+                            accel_noise_m_s2=0.02),
     accel_noise_m_s2=0.02,
+    accel_lever_arm_m=0.005,
 )
 
 
