@@ -173,6 +173,14 @@ def _wrap180(d: np.ndarray) -> np.ndarray:
     return (np.asarray(d) + 180.0) % 360.0 - 180.0
 
 
+def _have_fusion() -> bool:
+    try:
+        import imufusion  # noqa: F401
+    except ImportError:  # optional: the "bench" extra; the column then shows "-"
+        return False
+    return True
+
+
 def _fusion(rate_hz: float):
     import imufusion
 
@@ -220,6 +228,7 @@ def run_stage(t: np.ndarray, raw: np.ndarray, accel: np.ndarray | None,
     first = -1
     out = []
     rate = 1.0 / float(np.median(np.diff(t)))
+    with_fusion = with_fusion and _have_fusion()
     fus = None
     fus_rot: list | None = [] if with_fusion and gyro is not None else None
     spent = 0.0
@@ -421,13 +430,14 @@ def broad_table(limit: int | None) -> str | None:
             err[truth_ok] = broad_heading_error(
                 Rotation.from_euler("ZYX", est[truth_ok], degrees=True), r_true_all)
             err[~has] = math.nan
-            q = np.array(fus)
+            q = np.array(fus) if fus is not None else np.full((n, 4), math.nan)
             qok = np.all(np.isfinite(q), axis=1) & truth_ok
             fus_err = np.full(n, math.nan)
             fe = np.full(int(truth_ok.sum()), math.nan)
             sel = qok[truth_ok]
-            fe[sel] = broad_heading_error(Rotation.from_quat(q[qok][:, [1, 2, 3, 0]]),
-                                          r_true_all[sel])
+            if np.any(sel):
+                fe[sel] = broad_heading_error(Rotation.from_quat(q[qok][:, [1, 2, 3, 0]]),
+                                              r_true_all[sel])
             fus_err[truth_ok] = fe
             _, s, flagged = _arrays(out)
             for part, mask in (("clean", move_all & ~disturbed_truth),
@@ -437,7 +447,8 @@ def broad_table(limit: int | None) -> str | None:
                 if not sc:
                     continue
                 with_h = f"{np.mean(has[mask]):.2f}"
-                fr = f"{np.sqrt(np.nanmean(fus_err[mask] ** 2)):.2f}"
+                fm = fus_err[mask]
+                fr = f"{np.sqrt(np.nanmean(fm ** 2)):.2f}" if np.any(np.isfinite(fm)) else "-"
                 rows.append([trial, start, part, sc["n"], with_h, *_cells(sc), fr,
                              f"{mc} / {mb}", f"{hc} / {hb}"])
     return table(headers, rows)
