@@ -4,9 +4,10 @@ Pure computation (numpy/scipy): no I/O, no clocks, no transport, no viz.
 """
 
 from .config import ConfigError, EstimatorConfig
-from .estimator import Decision, EstimatorStatus, OnlineCalibrator
+from .estimator import Decision, OnlineCalibrator
 from .extraction import calibration_from_ellipsoid
 from .record import from_record, to_record
+from .status import EstimatorCounters, EstimatorStatus
 from .types import (
     AccelSample,
     Calibration,
@@ -31,6 +32,7 @@ __all__ = [
     "Decision",
     "Ellipsoid",
     "EstimatorConfig",
+    "EstimatorCounters",
     "EstimatorState",
     "EstimatorStatus",
     "FitModel",

@@ -176,6 +176,28 @@ class EstimatorConfig:
     dip_gate_deg: float = 6.0
     #: Inclination (deg) of the reference field used for the heading uncertainty.
     reference_inclination_deg: float = 60.0
+    #: Headings (evenly spaced, level vehicle) the heading uncertainty is averaged over.
+    uncertainty_headings: int = 12
+    #: Accelerometer readings with a component or a magnitude |f| at or beyond
+    #: ``max_accel_magnitude`` (m/s^2), or |f| at or below ``min_accel_magnitude``
+    #: (m/s^2), carry no usable tilt: counted, the sample is used without them.
+    min_accel_magnitude: float = 1.0e-3
+    max_accel_magnitude: float = 1.0e3
+    #: Robust re-seed of a cold start whose fit is bad: trimmed least squares for
+    #: this many rounds, each dropping the samples whose relative |field| residual is
+    #: beyond ``reseed_residual_factor`` times the median residual of the kept ones
+    #: (never below ``reseed_residual_floor``, a fraction of the field).
+    reseed_rounds: int = 4
+    reseed_residual_factor: float = 3.0
+    reseed_residual_floor: float = 0.01
+    #: The normalisation (centre x0 and scale of the coordinates the information is
+    #: kept in) moves to the current sphere fit when its centre moved by at least
+    #: ``renormalise_centre_shift`` scales, or its radius left the ratio range
+    #: (``renormalise_min_radius_ratio``, ``renormalise_max_radius_ratio``) to the
+    #: scale: it keeps the normal equations well scaled (the map is exact).
+    renormalise_centre_shift: float = 0.25
+    renormalise_min_radius_ratio: float = 0.67
+    renormalise_max_radius_ratio: float = 1.5
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -190,6 +212,7 @@ class EstimatorConfig:
         for name in (
             "evaluate_every", "evaluate_every_accepted", "block_size", "min_samples",
             "recent_samples", "change_window", "drift_confirmations", "drift_check_every",
+            "uncertainty_headings", "reseed_rounds",
         ):
             v = getattr(self, name)
             _check(isinstance(v, int) and v >= 1, name, "an integer >= 1", self)
@@ -212,6 +235,8 @@ class EstimatorConfig:
             "uncovered_gate_factor", "max_fit_error",
             "outlier_gate", "outlier_sigmas", "outlier_gate_min", "cold_outlier_gate",
             "max_heading_uncertainty_deg", "max_plane_flatness", "max_plane_normal_tilt_deg",
+            "min_accel_magnitude", "reseed_residual_factor", "reseed_residual_floor",
+            "renormalise_centre_shift", "renormalise_min_radius_ratio",
         ):
             _check(getattr(self, name) > 0, name, "> 0", self)
         _check(
@@ -232,6 +257,12 @@ class EstimatorConfig:
         _check(
             self.outlier_gate_min <= self.outlier_gate, "outlier_gate_min", "<= outlier_gate", self
         )
+        _check(self.max_accel_magnitude > self.min_accel_magnitude, "max_accel_magnitude",
+               "> min_accel_magnitude", self)
+        _check(self.renormalise_min_radius_ratio < 1.0, "renormalise_min_radius_ratio", "< 1",
+               self)
+        _check(self.renormalise_max_radius_ratio > 1.0, "renormalise_max_radius_ratio", "> 1",
+               self)
 
 
 def _check(ok: bool, name: str, what: str, cfg: EstimatorConfig) -> None:

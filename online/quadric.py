@@ -20,10 +20,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from .types import Ellipsoid, FitModel
+from .types import Ellipsoid, FitModel, Reason
 
 N_THETA = 9
 N_AUG = 10
+#: Index of the constant term of psi (psi_8 = 1): Z[I_ONE, I_ONE] is the weight of the
+#: samples in Z (their effective count under forgetting).
+I_ONE = 8
 
 
 def design(u: np.ndarray) -> np.ndarray:
@@ -213,26 +216,37 @@ def solve(
 def ellipsoid_from_theta(
     theta: np.ndarray, x0: np.ndarray, scale: float
 ) -> tuple[Ellipsoid | None, str]:
-    """The raw-space ellipsoid of theta, or (None, reason) when it is not one.
+    """The raw-space ellipsoid of theta, or (None, reason text) when it is not one."""
+    e, _, why = check_ellipsoid(theta, x0, scale)
+    return e, why
 
-    Positive definiteness of A is checked by Cholesky; the implied radius^2 must
-    be positive.
+
+def check_ellipsoid(
+    theta: np.ndarray, x0: np.ndarray, scale: float
+) -> tuple[Ellipsoid | None, Reason | None, str]:
+    """The raw-space ellipsoid of theta, or (None, reason, detail) when it is not one.
+
+    The reason is found here, where the test fails: NOT_FINITE (a coefficient is
+    NaN or infinite), NOT_POSITIVE_DEFINITE (Cholesky of A fails),
+    RADIUS_NOT_POSITIVE (the implied radius^2 is not positive).
     """
     a, b, c = theta_to_quadric(theta)
     if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b)) and np.isfinite(c)):
-        return None, "not finite"
+        return None, Reason.NOT_FINITE, "not finite"
     try:
         np.linalg.cholesky(a)
     except np.linalg.LinAlgError:
         eig = np.linalg.eigvalsh(a)
         eig_text = np.array2string(eig, precision=3)
-        return None, f"not positive definite (eigenvalues of A {eig_text})"
+        return None, Reason.NOT_POSITIVE_DEFINITE, (
+            f"not positive definite (eigenvalues of A {eig_text})")
     center_u = -np.linalg.solve(a, b)
     rho2 = float(center_u @ a @ center_u - c)
     if not rho2 > 0:
-        return None, f"radius not positive (implied radius^2 {rho2:.3g})"
+        return None, Reason.RADIUS_NOT_POSITIVE, (
+            f"radius not positive (implied radius^2 {rho2:.3g})")
     center = np.asarray(x0, dtype=float) + scale * center_u
-    return Ellipsoid(center, a / (scale * scale * rho2)), ""
+    return Ellipsoid(center, a / (scale * scale * rho2)), None, ""
 
 
 def ellipsoid_to_theta(e: Ellipsoid, x0: np.ndarray, scale: float) -> np.ndarray:

@@ -17,6 +17,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+#: Standard gravity (m/s^2): |specific force| of a sensor at rest. The one
+#: definition in the package (the simulator uses it too).
+STANDARD_GRAVITY = 9.80665
+
 
 class InvalidSample(ValueError):
     """A sample that cannot be used (wrong shape, NaN or infinite values)."""

@@ -39,7 +39,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from magsphere.online.seed_model import PAPER_MODEL, PAPER_OFFSET_V, k_matrix, n_matrix
-from magsphere.online.types import SeedModel
+from magsphere.online.types import STANDARD_GRAVITY, SeedModel
 from scipy.spatial.transform import Rotation
 
 __all__ = [
@@ -62,8 +62,9 @@ __all__ = [
     "tumble",
 ]
 
-#: Standard gravity in m/s^2 (magnitude of the simulated specific force at rest).
-GRAVITY = 9.80665
+#: Standard gravity in m/s^2 (magnitude of the simulated specific force at rest): the
+#: estimator's own constant, so the simulated rest reading is what it takes as gravity.
+GRAVITY = STANDARD_GRAVITY
 
 
 def _readonly(a: np.ndarray | list | tuple, shape: tuple[int, ...] | None = None,
