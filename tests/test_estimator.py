@@ -357,23 +357,61 @@ def test_spikes_are_gated_and_counted():
 
 
 def test_never_worse_keeps_current_on_worse_candidate():
-    """A calibration in force is kept when a candidate does worse on recent data."""
+    """A calibration in force is kept when a candidate does worse on recent data.
+
+    The gates are opened so the noisy samples are used (not gated out as a field
+    change): the candidates are fitted to them and are 10x worse in heading than
+    the calibration in force, and none of them may replace it."""
     rng = np.random.default_rng(51)
     dist = sim.Distortion.random(rng, F_UT)
     good = sim.tumble(3000, rng, distortion=dist, noise_rel=0.002)
     est = _run(good.raw)
     current = est.calibration
-    # a candidate is fitted to very noisy data of the same sensor
+    # candidates are fitted to very noisy data of the same sensor
     noisy = sim.tumble(3000, rng, distortion=dist, noise_rel=0.04)
-    cfg = EstimatorConfig(max_fit_error=0.2, outlier_gate=0.5)
+    cfg = EstimatorConfig(max_fit_error=0.2, outlier_gate=0.5, outlier_gate_min=0.5)
     est2 = OnlineCalibrator(cfg, field_strength=F_UT, initial=current)
     est2.update_many(noisy.raw[:600])
     est2.update_many(good.raw[:1000])
     est2.finish()
-    assert est2.calibration is current or est2.reason is Reason.KEPT_CURRENT or (
-        sim.heading_error_deg(est2.calibration.offset, est2.calibration.matrix, good).rms_deg
-        <= sim.heading_error_deg(current.offset, current.matrix, good).rms_deg * 1.5
-    )
+    assert est2.n_outliers == 0 and est2.n_evaluations >= 5  # the noisy samples were used
+    cand = est2.candidate
+    assert cand is not None and cand is not current
+    err_cur = sim.heading_error_deg(current.offset, current.matrix, good).rms_deg
+    err_cand = sim.heading_error_deg(cand.offset, cand.matrix, good).rms_deg
+    assert err_cand > 3.0 * err_cur  # the candidate is worse: replacing would hurt
+    assert est2.calibration is current and est2.counters.acceptances == 0
+    assert est2.reason is Reason.KEPT_CURRENT and est2.state is EstimatorState.ACCEPTED
+
+
+def test_never_worse_rule_on_the_recent_error_and_the_uncertainty():
+    """The replacement rule itself: worse on recent data is never taken, however
+    certain; better by min_improvement is; no worse and more certain is."""
+    from magsphere.online.decision import FitFigures, decide
+
+    rng = np.random.default_rng(52)
+    rec = sim.tumble(2000, rng, distortion=sim.Distortion.random(rng, F_UT))
+    current = _run(rec.raw).calibration
+    cfg = EstimatorConfig()
+    certain = replace(current, heading_uncertainty_deg=0.1 * current.heading_uncertainty_deg)
+    vague = replace(current, heading_uncertainty_deg=2.0 * current.heading_uncertainty_deg)
+
+    def verdict(e_new, e_cur, cand, final=False):
+        fig = FitFigures(2000, FitModel.ELLIPSOID, 0.9, ellipsoid=cand.ellipsoid, condition=10.0,
+                         fit_error=0.001, heading_uncertainty_deg=0.1, recent_error=e_new,
+                         current_recent_error=e_cur, final=final)
+        d = decide(cfg, fig, current, cand)
+        assert (d.reason is Reason.ACCEPTED) == d.replace_current
+        return d.replace_current
+
+    assert not verdict(0.015, 0.01, certain)  # 1.5x worse: kept, even far more certain
+    assert not verdict(0.015, 0.01, certain, final=True)
+    assert not verdict(0.0105, 0.01, certain)  # beyond min_improvement worse
+    assert verdict(0.0097, 0.01, vague)  # better by more than min_improvement
+    assert not verdict(0.0099, 0.01, vague)  # better, but within the margin, less certain
+    assert verdict(0.0101, 0.01, certain)  # no worse and more certain
+    assert not verdict(0.0101, 0.01, current)  # no worse, equally certain: hysteresis
+    assert verdict(0.0101, 0.01, current, final=True)  # ... except at the end of a log
 
 
 def test_warm_start_is_in_force_from_the_first_sample():

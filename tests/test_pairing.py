@@ -36,7 +36,12 @@ def test_old_samples_are_dropped_and_gap_limit():
     h: History[AccelSample] = History(max_age_s=1.0)
     for i in range(300):
         h.add(_acc(i * 0.01, i))
-    assert h.latest_not_newer(1.0) is None or h.latest_not_newer(1.0).seq >= 100
+    # newest t = 2.99 s: everything older than 1.99 s is gone, the rest is kept
+    assert h.latest_not_newer(1.0) is None
+    assert h.latest_not_newer(1.98) is None
+    assert h.latest_not_newer(2.005).seq == 200
+    assert h.latest_not_newer(2.99).seq == 299
+    assert 100 <= len(h) <= 101  # the sample at exactly 1.0 s of age is a rounding matter
     h.add(_acc(0.0, 999))  # far too old: counted, not kept
     assert h.dropped_old == 1
     assert h.latest_not_newer(10.0, max_gap_s=0.5) is None

@@ -73,13 +73,26 @@ def test_good_data_mixed_with_garbage_still_calibrates(garbage, accel):
 @SETTINGS
 @given(st.integers(min_value=0, max_value=5), st.floats(min_value=1e-3, max_value=1e4))
 def test_any_scale_and_offset(seed, scale):
+    """Raw units of any size: the same calibration, mapped to the scaled units.
+
+    corrected = M' (s raw + c - g') = (s M') (raw - (g' - c) / s): the fit of the
+    scaled samples, mapped back, is the fit of the original ones."""
     rec = _good_tumble(seed=seed)
+    base = OnlineCalibrator(field_strength=50.0)
+    base.update_many(rec.raw)
+    base.finish()
     raw = rec.raw * scale + 1000.0 * scale
     est = OnlineCalibrator(field_strength=50.0)
     est.update_many(raw)
     est.finish()
     _check_outputs(est)
-    assert est.calibration is not None
+    b, c = base.calibration, est.calibration
+    assert c is not None and c.model is b.model and est.state is base.state
+    offset = (c.offset - 1000.0 * scale) / scale
+    matrix = c.matrix * scale
+    np.testing.assert_allclose(offset, b.offset, rtol=0, atol=1e-9 * 50.0)
+    np.testing.assert_allclose(matrix, b.matrix, rtol=0, atol=1e-9 * np.abs(b.matrix).max())
+    assert sim.heading_error_deg(offset, matrix, rec).rms_deg < 0.2
 
 
 @SETTINGS
