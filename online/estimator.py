@@ -23,15 +23,11 @@ One sample (raw units, sensor frame), :meth:`OnlineCalibrator.update`:
    than ``disturbance_outlier_fraction`` of the window around it are outliers, the
    field is disturbed (a passing truck) and the sample is held out as well.
 4. Otherwise it is *used*: its quadric design row is folded into the information
-   matrix Z (augmented normal equations, see :mod:`online.quadric`) with
-   exponential forgetting. This is recursive least squares in information form:
-   the estimate after any sample is the solution of Z, exact whatever the order
-   of folding, so the per-sample path (:meth:`update`, folding blocks) and the
-   vectorised path (:meth:`update_many`) give the same estimate to rounding.
-   With forgetting (< 1), Z relaxes towards a prior (stabilised forgetting):
-   Z_n = lambda Z_{n-1} + psi psi^T + (1 - lambda) Z_prior, where Z_prior is the
-   information of ``prior_weight_samples`` ideal samples on the calibration in
-   force. Directions the data do not excite keep the prior instead of winding up.
+   matrix Z (augmented normal equations, :mod:`online.quadric`) with exponential
+   forgetting and a prior (:mod:`online.information`). This is recursive least
+   squares in information form: the estimate after any sample is the solution of
+   Z, exact whatever the order of folding, so the per-sample path (:meth:`update`,
+   folding blocks) and the vectorised path (:meth:`update_many`) agree to rounding.
 
 One evaluation, every ``evaluate_every`` samples (:meth:`_evaluate`): a
 persistent change restarts the fit; the drift tracker checks the offset; the
@@ -204,101 +200,9 @@ class OnlineCalibrator:
         self._use_ready(final=True)
         return self._evaluate(force=True)
 
-    # -------------------------------------------------------------- reading
-    @property
-    def counters(self) -> EstimatorCounters:
-        """Every counter (a snapshot)."""
-        return EstimatorCounters(
-            arrived=self.n_arrived, used=self.n_used,
-            pending=self.n_arrived - self._intake.n_decided,
-            outliers=self._intake.n_outliers, disturbed=self._intake.n_disturbed,
-            non_finite=self.n_non_finite, out_of_range=self.n_out_of_range,
-            bad_accel=self.n_bad_accel, dynamic_accel=self.n_dynamic_accel,
-            purged=self.n_purged, evaluations=self.n_evaluations,
-            acceptances=self.n_acceptances, changes=self.n_changes, reseeds=self.n_reseeds,
-            drift_switches=self._drift.n_switches,
-        )
-
-    @property
-    def status(self) -> EstimatorStatus:
-        """A snapshot of counters and state."""
-        c = self.counters
-        return EstimatorStatus(
-            state=self.state, reason=self.reason, message=self.message,
-            samples_received=c.received, samples_used=c.used, outliers=c.outliers,
-            disturbed=c.disturbed, non_finite=c.non_finite, out_of_range=c.out_of_range,
-            pending=c.pending, evaluations=c.evaluations, acceptances=c.acceptances,
-            changes=c.changes, coverage=self.last_coverage, model=self.model,
-            drift_mode=self.drift_mode, counters=c,
-        )
-
-    @property
-    def n_outliers(self) -> int:
-        return self._intake.n_outliers
-
-    @property
-    def n_disturbed(self) -> int:
-        return self._intake.n_disturbed
-
-    @property
-    def n_drift_switches(self) -> int:
-        return self._drift.n_switches
-
-    @property
-    def drift_mode(self) -> drift.DriftMode:
-        """The memory mode: the configured one (static) or drift tracking."""
-        return self._drift.mode
-
-    @property
-    def last_drift_shift(self) -> drift.OffsetShift | None:
-        """The offset shift measured at the latest full drift check (None: none)."""
-        return self._drift.last_shift
-
-    def information(self) -> np.ndarray:
-        """Augmented information matrix (10, 10) in the current normalisation."""
-        self._flush()
-        return self._info.total(self._intake.n_decided)
-
-    def estimate(self, model: FitModel = FitModel.ELLIPSOID) -> Ellipsoid | None:
-        """Least-squares ellipsoid of all samples used so far (None if not one)."""
-        self._flush()
-        info = self._info
-        if info.x0 is None:
-            return None
-        z = info.total(self._intake.n_decided)
-        try:
-            theta, _, _ = quadric.solve(
-                fit_information(z, info.z, model, self.config.noise_bias_rounds), model)
-        except np.linalg.LinAlgError:
-            return None
-        e, _ = quadric.ellipsoid_from_theta(theta, info.x0, info.scale)
-        return e
-
-    def covariance(self, model: FitModel = FitModel.ELLIPSOID) -> np.ndarray | None:
-        """Covariance (k, k) of the model's coefficients in normalised units."""
-        self._flush()
-        info = self._info
-        if info.x0 is None:
-            return None
-        try:
-            theta, zff, _ = quadric.solve(info.total(self._intake.n_decided), model)
-        except np.linalg.LinAlgError:
-            return None
-        sigma2 = residual_variance(info.z, theta, zff.shape[0])
-        return sigma2 * np.linalg.inv(zff)
-
-    def coverage_weights(self) -> np.ndarray:
-        """Per-cell sample weights of the coarse coverage grid (for display)."""
-        self._flush()
-        return self._info.coarse_weights()
-
-    def recent_fit_error(self, cal: Calibration) -> float:
-        """Relative RMS of |corrected|/F - 1 of ``cal`` on the recent inlier samples."""
-        self._flush()
-        return recent_error(cal, self._recent.samples())
-
     # ------------------------------------------------------------ one sample
     def _flush(self) -> None:
+        """Handle the buffered samples of the per-sample path as one block."""
         if self._buf:
             block = np.array(self._buf)
             self._buf.clear()
@@ -346,6 +250,9 @@ class OnlineCalibrator:
 
     # ------------------------------------------------------------ one evaluation
     def _evaluate(self, *, force: bool = False) -> Decision:
+        """One evaluation: schedule the next; restart on a persistent change; check
+        for drift; fit the candidates (when the fit grew); decide; re-seed a bad cold
+        start; put the decision into effect. ``force``: the end of the stream."""
         cfg = self.config
         n_eff = self._n_fit if self._info.lam >= 1.0 else min(
             self._n_fit, 1.0 / (1.0 - self._info.lam))
@@ -507,6 +414,99 @@ class OnlineCalibrator:
         d = decisions.field_changed(frac)
         self._apply(d)
         return d
+
+    # -------------------------------------------------------------- reading
+    @property
+    def counters(self) -> EstimatorCounters:
+        """Every counter (a snapshot)."""
+        return EstimatorCounters(
+            arrived=self.n_arrived, used=self.n_used,
+            pending=self.n_arrived - self._intake.n_decided,
+            outliers=self._intake.n_outliers, disturbed=self._intake.n_disturbed,
+            non_finite=self.n_non_finite, out_of_range=self.n_out_of_range,
+            bad_accel=self.n_bad_accel, dynamic_accel=self.n_dynamic_accel,
+            purged=self.n_purged, evaluations=self.n_evaluations,
+            acceptances=self.n_acceptances, changes=self.n_changes, reseeds=self.n_reseeds,
+            drift_switches=self._drift.n_switches,
+        )
+
+    @property
+    def status(self) -> EstimatorStatus:
+        """A snapshot of counters and state."""
+        c = self.counters
+        return EstimatorStatus(
+            state=self.state, reason=self.reason, message=self.message,
+            samples_received=c.received, samples_used=c.used, outliers=c.outliers,
+            disturbed=c.disturbed, non_finite=c.non_finite, out_of_range=c.out_of_range,
+            pending=c.pending, evaluations=c.evaluations, acceptances=c.acceptances,
+            changes=c.changes, coverage=self.last_coverage, model=self.model,
+            drift_mode=self.drift_mode, counters=c,
+        )
+
+    @property
+    def n_outliers(self) -> int:
+        return self._intake.n_outliers
+
+    @property
+    def n_disturbed(self) -> int:
+        return self._intake.n_disturbed
+
+    @property
+    def n_drift_switches(self) -> int:
+        return self._drift.n_switches
+
+    @property
+    def drift_mode(self) -> drift.DriftMode:
+        """The memory mode: the configured one (static) or drift tracking."""
+        return self._drift.mode
+
+    @property
+    def last_drift_shift(self) -> drift.OffsetShift | None:
+        """The offset shift measured at the latest full drift check (None: none)."""
+        return self._drift.last_shift
+
+    def information(self) -> np.ndarray:
+        """Augmented information matrix (10, 10) in the current normalisation."""
+        self._flush()
+        return self._info.total(self._intake.n_decided)
+
+    def estimate(self, model: FitModel = FitModel.ELLIPSOID) -> Ellipsoid | None:
+        """Least-squares ellipsoid of all samples used so far (None if not one)."""
+        self._flush()
+        info = self._info
+        if info.x0 is None:
+            return None
+        z = info.total(self._intake.n_decided)
+        try:
+            theta, _, _ = quadric.solve(
+                fit_information(z, info.z, model, self.config.noise_bias_rounds), model)
+        except np.linalg.LinAlgError:
+            return None
+        e, _ = quadric.ellipsoid_from_theta(theta, info.x0, info.scale)
+        return e
+
+    def covariance(self, model: FitModel = FitModel.ELLIPSOID) -> np.ndarray | None:
+        """Covariance (k, k) of the model's coefficients in normalised units."""
+        self._flush()
+        info = self._info
+        if info.x0 is None:
+            return None
+        try:
+            theta, zff, _ = quadric.solve(info.total(self._intake.n_decided), model)
+        except np.linalg.LinAlgError:
+            return None
+        sigma2 = residual_variance(info.z, theta, zff.shape[0])
+        return sigma2 * np.linalg.inv(zff)
+
+    def coverage_weights(self) -> np.ndarray:
+        """Per-cell sample weights of the coarse coverage grid (for display)."""
+        self._flush()
+        return self._info.coarse_weights()
+
+    def recent_fit_error(self, cal: Calibration) -> float:
+        """Relative RMS of |corrected|/F - 1 of ``cal`` on the recent inlier samples."""
+        self._flush()
+        return recent_error(cal, self._recent.samples())
 
 
 __all__ = ["Decision", "EstimatorCounters", "EstimatorStatus", "OnlineCalibrator",
