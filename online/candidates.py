@@ -237,15 +237,15 @@ class CandidateFitter:
         if al is None:
             return cal
         angle = float(np.linalg.norm(al.rotvec_deg))
-        info_ = {"rotation_deg": list(al.rotvec_deg), "sigma_deg": list(al.sigma_deg),
-                 "samples": int(al.samples), "dip_deg": al.dip_deg,
-                 "source": "accelerometer (constant vertical field)"}
+        record = {"rotation_deg": list(al.rotvec_deg), "sigma_deg": list(al.sigma_deg),
+                  "samples": int(al.samples), "dip_deg": al.dip_deg,
+                  "source": "accelerometer (constant vertical field)"}
         if angle > cfg.max_misalignment_deg:
-            info_["refused"] = (f"misalignment {angle:.1f} deg > {cfg.max_misalignment_deg:.1f} "
-                                "deg: check the mount setting")
-            extra["alignment"] = info_
+            record["refused"] = (f"misalignment {angle:.1f} deg > "
+                                 f"{cfg.max_misalignment_deg:.1f} deg: check the mount setting")
+            extra["alignment"] = record
             return cal
-        extra["alignment"] = info_
+        extra["alignment"] = record
         # tilt error of the alignment turns into heading error ~ tan(inclination)
         tilt_sigma = math.hypot(al.sigma_deg[0], al.sigma_deg[1]) / math.sqrt(2.0)
         tan_inc = math.tan(math.radians(cfg.reference_inclination_deg))

@@ -262,8 +262,8 @@ class OnlineCalibrator:
         if self.calibration is not None and bad:
             return self._restart_fit()
         if self._gate.cold_ref is not None and bad:
-            self._gate.cold_ref = None  # the cold-start gate disagrees with the data: drop it
-            self._intake.bad_fraction = 0.0
+            self._gate.drop_cold_ref()
+            self._intake.forget_bad_fraction()
         grew = self._n_fit - self._n_fit_at_fit >= cfg.evaluate_growth * n_eff
         # drift checks go with the candidate fits (evaluate_growth), and at least
         # every drift_check_every samples: cheap on long static runs
@@ -366,7 +366,7 @@ class OnlineCalibrator:
         k = ring.drop(flags)
         self.n_used -= k
         self._n_fit -= k
-        self._intake.n_outliers += k
+        self._intake.count_purged(k)
         self.n_purged += k
         return k
 
@@ -404,8 +404,8 @@ class OnlineCalibrator:
         self._drift.reset(self._intake.n_decided)
         self._info.restart(self.config.forgetting_factor)
         self._recent.clear()
-        self._intake.bad_fraction = 0.0
-        self._gate.gating = False
+        self._intake.forget_bad_fraction()
+        self._gate.suspend()
         self._n_fit = 0
         self._n_fit_at_fit = 0
         # evaluate at the cold-start cadence again: the calibration in force is known

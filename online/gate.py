@@ -59,6 +59,14 @@ class Gate:
         al = cal.extra.get("alignment") if cal.alignment is not None else None
         self.dip_deg = None if al is None else float(al["dip_deg"])
 
+    def suspend(self) -> None:
+        """No gating against the calibration in force (it is known to be off)."""
+        self.gating = False
+
+    def drop_cold_ref(self) -> None:
+        """The cold-start gate disagrees with the data: gate nothing before a calibration."""
+        self.cold_ref = None
+
     def cold_start(self, e: Ellipsoid) -> None:
         """Before any calibration: gate against the robust fit ``e`` (cold_outlier_gate)."""
         self.cold_ref = (e.center.copy(), symmetric_sqrt(e.shape))

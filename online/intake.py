@@ -85,9 +85,13 @@ class Intake:
         self.n_outliers = 0
         self.n_disturbed = 0
 
-    @property
-    def pending(self) -> int:
-        return self.flag.shape[0]
+    def count_purged(self, k: int) -> None:
+        """``k`` used samples were taken back out as outliers after all."""
+        self.n_outliers += k
+
+    def forget_bad_fraction(self) -> None:
+        """Start the running bad fraction afresh (after a restart or a dropped gate)."""
+        self.bad_fraction = 0.0
 
     def add(self, raw: np.ndarray, acc: np.ndarray, flags: np.ndarray) -> None:
         """Gated samples (N, 3) with their outlier flags join the window."""
