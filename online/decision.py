@@ -178,6 +178,12 @@ def field_changed(bad_fraction: float) -> Decision:
     )
 
 
+def warm_start() -> Decision:
+    """The decision of a warm start: a stored calibration is in force from the start."""
+    return Decision(EstimatorState.ACCEPTED, Reason.WARM_START,
+                    "warm start from a stored calibration")
+
+
 def outcome(d: Decision, in_force: Calibration | None) -> tuple[EstimatorState, Reason, str]:
     """State, reason and message reported after ``d`` with ``in_force`` the calibration
     in force then: any calibration in force means ACCEPTED, and a candidate that
@@ -192,4 +198,5 @@ def outcome(d: Decision, in_force: Calibration | None) -> tuple[EstimatorState, 
     return EstimatorState.ACCEPTED, d.reason, message
 
 
-__all__ = ["Decision", "FitFigures", "decide", "field_changed", "outcome", "recent_error"]
+__all__ = ["Decision", "FitFigures", "decide", "field_changed", "outcome", "recent_error",
+           "warm_start"]

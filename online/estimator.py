@@ -129,9 +129,8 @@ class OnlineCalibrator:
             self._info.start_at(initial.ellipsoid)
             self.calibration = initial
             self.model = initial.model
-            self.state = EstimatorState.ACCEPTED
-            self.reason = Reason.WARM_START
-            self.message = "warm start from a stored calibration"
+            self.state, self.reason, self.message = decisions.outcome(
+                decisions.warm_start(), initial)
 
     # ------------------------------------------------------------------ input
     def update(
