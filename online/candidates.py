@@ -46,6 +46,34 @@ def residual_variance(z_data: np.ndarray, theta: np.ndarray, k: int) -> float:
     return max(cost, 0.0) / max(n_eff - k, 1.0)
 
 
+def least_squares_ellipsoid(info: InformationState, pos: int, model: FitModel,
+                            rounds: int) -> Ellipsoid | None:
+    """The model's least-squares ellipsoid of the information at ``pos`` (noise bias
+    removed for the full ellipsoid, ``rounds``); None when there is none."""
+    if info.x0 is None:
+        return None
+    z = info.total(pos)
+    try:
+        theta, _, _ = quadric.solve(fit_information(z, info.z, model, rounds), model)
+    except np.linalg.LinAlgError:
+        return None
+    e, _ = quadric.ellipsoid_from_theta(theta, info.x0, info.scale)
+    return e
+
+
+def coefficient_covariance(info: InformationState, pos: int,
+                           model: FitModel) -> np.ndarray | None:
+    """Covariance (k, k) of the model's coefficients (normalised units) at ``pos``."""
+    if info.x0 is None:
+        return None
+    try:
+        theta, zff, _ = quadric.solve(info.total(pos), model)
+    except np.linalg.LinAlgError:
+        return None
+    sigma2 = residual_variance(info.z, theta, zff.shape[0])
+    return sigma2 * np.linalg.inv(zff)
+
+
 class CandidateFitter:
     """Fits and measures candidates for one estimator (its output units and convention)."""
 
@@ -317,5 +345,5 @@ def robust_refit(pts: np.ndarray, x0: np.ndarray, scale: float,
     return e, keep
 
 
-__all__ = ["CandidateFitter", "fit_information", "residual_variance", "robust_refit",
-           "unit_maps"]
+__all__ = ["CandidateFitter", "coefficient_covariance", "fit_information",
+           "least_squares_ellipsoid", "residual_variance", "robust_refit", "unit_maps"]

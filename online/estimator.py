@@ -45,8 +45,13 @@ from dataclasses import replace
 import numpy as np
 
 from . import decision as decisions
-from . import drift, quadric
-from .candidates import CandidateFitter, fit_information, residual_variance, robust_refit
+from . import drift
+from .candidates import (
+    CandidateFitter,
+    coefficient_covariance,
+    least_squares_ellipsoid,
+    robust_refit,
+)
 from .config import EstimatorConfig
 from .decision import Decision, FitFigures, recent_error
 from .drift_tracker import DriftTracker
@@ -250,8 +255,8 @@ class OnlineCalibrator:
     # ------------------------------------------------------------ one evaluation
     def _evaluate(self, *, force: bool = False) -> Decision:
         """One evaluation: schedule the next; restart on a persistent change; check
-        for drift; fit the candidates (when the fit grew); decide; re-seed a bad cold
-        start; put the decision into effect. ``force``: the end of the stream."""
+        for drift; when the fit grew (or at the end, ``force``), judge a new
+        candidate and put the decision into effect."""
         cfg = self.config
         n_eff = self._n_fit if self._info.lam >= 1.0 else min(
             self._n_fit, 1.0 / (1.0 - self._info.lam))
@@ -276,6 +281,16 @@ class OnlineCalibrator:
         if (self.calibration is not None and self._last_decision is not None and not force
                 and not grew):
             return self._last_decision
+        decision = self._judge(final=force)
+        self._apply(decision)
+        if drift_note:
+            self.message = f"{self.message}; {drift_note}"
+        self._last_decision = decision
+        return decision
+
+    def _judge(self, *, final: bool) -> Decision:
+        """Fit the best candidate, compare it with the calibration in force on the
+        recent samples, decide; a cold start whose fit is bad is re-seeded."""
         self._n_fit_at_fit = self._n_fit
         cand, candidate = self._best_candidate()
         if candidate is not None and self.calibration is not None:
@@ -284,9 +299,9 @@ class OnlineCalibrator:
                 cand,
                 recent_error=recent_error(candidate, recent),
                 current_recent_error=recent_error(self.calibration, recent),
-                final=force,
+                final=final,
             )
-        decision = decisions.decide(cfg, cand, self.calibration, candidate)
+        decision = decisions.decide(self.config, cand, self.calibration, candidate)
         if (
             decision.reason is Reason.FIT_ERROR_TOO_HIGH
             and self.calibration is None
@@ -297,10 +312,6 @@ class OnlineCalibrator:
                 decision, message=decision.message + "; re-seeded from the recent samples "
                 "with a robust fit, outliers are now gated"
             )
-        self._apply(decision)
-        if drift_note:
-            self.message = f"{self.message}; {drift_note}"
-        self._last_decision = decision
         return decision
 
     def _schedule_next(self, n_eff: float) -> None:
@@ -472,30 +483,13 @@ class OnlineCalibrator:
     def estimate(self, model: FitModel = FitModel.ELLIPSOID) -> Ellipsoid | None:
         """Least-squares ellipsoid of all samples used so far (None if not one)."""
         self._flush()
-        info = self._info
-        if info.x0 is None:
-            return None
-        z = info.total(self._intake.n_decided)
-        try:
-            theta, _, _ = quadric.solve(
-                fit_information(z, info.z, model, self.config.noise_bias_rounds), model)
-        except np.linalg.LinAlgError:
-            return None
-        e, _ = quadric.ellipsoid_from_theta(theta, info.x0, info.scale)
-        return e
+        return least_squares_ellipsoid(self._info, self._intake.n_decided, model,
+                                       self.config.noise_bias_rounds)
 
     def covariance(self, model: FitModel = FitModel.ELLIPSOID) -> np.ndarray | None:
         """Covariance (k, k) of the model's coefficients in normalised units."""
         self._flush()
-        info = self._info
-        if info.x0 is None:
-            return None
-        try:
-            theta, zff, _ = quadric.solve(info.total(self._intake.n_decided), model)
-        except np.linalg.LinAlgError:
-            return None
-        sigma2 = residual_variance(info.z, theta, zff.shape[0])
-        return sigma2 * np.linalg.inv(zff)
+        return coefficient_covariance(self._info, self._intake.n_decided, model)
 
     def coverage_weights(self) -> np.ndarray:
         """Per-cell sample weights of the coarse coverage grid (for display)."""
