@@ -6,7 +6,7 @@ Pure computation (numpy/scipy): no I/O, no clocks, no transport, no viz.
 from .config import ConfigError, EstimatorConfig
 from .estimator import Decision, OnlineCalibrator
 from .extraction import calibration_from_ellipsoid
-from .record import from_record, to_record
+from .record import RecordError, RecordReason, from_record, record_from_json, to_record
 from .status import EstimatorCounters, EstimatorStatus
 from .types import (
     AccelSample,
@@ -43,8 +43,11 @@ __all__ = [
     "MagSample",
     "OnlineCalibrator",
     "Reason",
+    "RecordError",
+    "RecordReason",
     "SeedModel",
     "calibration_from_ellipsoid",
     "from_record",
+    "record_from_json",
     "to_record",
 ]
