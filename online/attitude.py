@@ -36,10 +36,13 @@ import numpy as np
 from filterpy.kalman import KalmanFilter
 from scipy.spatial.transform import Rotation
 
+from .types import STANDARD_GRAVITY
+
 __all__ = ["AttitudeConfig", "AttitudeFilter", "GRAVITY_M_S2", "euler_zyx_rad", "skew"]
 
-#: Standard gravity, m/s^2 (the specific force at rest has this magnitude).
-GRAVITY_M_S2 = 9.80665
+#: Standard gravity, m/s^2 (the specific force at rest has this magnitude): the
+#: package's one definition, online.types.STANDARD_GRAVITY.
+GRAVITY_M_S2 = STANDARD_GRAVITY
 
 
 def skew(v: np.ndarray) -> np.ndarray:
