@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import logging
-import time
 
 from magsphere.online.types import AccelSample, Calibration, GyroSample, HeadingOutput, MagSample
 from magsphere.service import Frame, Service
 from magsphere.service_config import ServiceConfig
-from magsphere.transport.can_io import DEFAULT_DBC_PATH, CanLink, CanSettings
+from magsphere.transport.can_io import DEFAULT_DBC_PATH, CanLink, CanSettings, FrameError
 
 log = logging.getLogger(__name__)
 
@@ -33,6 +32,7 @@ class CanFrontend:
             raise ValueError("service.vehicle: a CAN bus serves one vehicle; '*' (fleet) "
                              "needs Zenoh")
         self.service = service
+        self._clock_ns = service.clock_ns  # arrival stamps on the service's clock
         self.vehicle = cfg.service.vehicle
         self.link = link if link is not None else CanLink(can_settings(cfg))
 
@@ -44,12 +44,11 @@ class CanFrontend:
     def _on_sample(self, sample: MagSample | AccelSample | GyroSample) -> None:
         kind = ("mag" if isinstance(sample, MagSample) else
                 "accel" if isinstance(sample, AccelSample) else "gyro")
-        self.service.submit(Frame(kind, self.vehicle, sample, None, time.monotonic_ns()))
+        self.service.submit(Frame(kind, self.vehicle, sample, None, self._clock_ns()))
 
-    def _on_bad(self, reason: str, msg) -> None:
-        # "wrong dlc: MagRaw (0x100) has 5 data bytes..." -> bad_can_frame:wrong_dlc
-        self.service.drop("bad_can_frame:" + reason.split(":")[0].strip().replace(" ", "_"),
-                          reason)
+    def _on_bad(self, err: FrameError, msg) -> None:
+        # counted by the code the codec set: bad_can_frame:wrong_dlc, ...
+        self.service.drop("bad_can_frame:" + err.reason.code, str(err))
 
     # ------------------------------------------------------------------ sink
     def heading(self, vehicle: str, out: HeadingOutput) -> None:

@@ -1,8 +1,16 @@
 """One vehicle's pipeline: samples in, estimator, heading out, calibration persisted.
 
-Transport-independent: it takes the typed samples of :mod:`online.types` (already
-mapped into the body frame FRD) and returns :class:`online.types.HeadingOutput`.
-The service owns one per vehicle (fleet mode: created on the first frame).
+Transport-independent: it takes the typed samples of :mod:`online.types` and
+returns :class:`online.types.HeadingOutput`. The service owns one per vehicle
+(fleet mode: created on the first frame) and routes each decoded frame to it.
+
+Two ways in. ``take_mag`` / ``take_accel`` / ``take_gyro`` take samples as they
+arrived (in the sensor's frame, with their arrival time): the pipeline maps them
+into the body frame FRD (``mount``, ``imu_mount``) and aligns the streams
+(:class:`magsphere.pairing.StreamAligner`: a raw sample waits for the
+accelerometer sample of its time), then answers each raw sample with a
+:class:`MagAnswer`. ``on_mag`` / ``on_accel`` / ``on_gyro`` take body-frame
+samples already in time order and use them at once (replays, tests, soak).
 
 Sample checks (``[checks]`` of the service config, docs/reliability.md): a raw
 sample from another sensor, stepping back in time, duplicated, all zero,
@@ -19,7 +27,11 @@ import logging
 import math
 import os
 import time
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import numpy as np
 
 from magsphere.online.config import EstimatorConfig
 from magsphere.online.estimator import OnlineCalibrator
@@ -31,9 +43,10 @@ from magsphere.online.types import (
     CalibrationError,
     GyroSample,
     HeadingOutput,
+    InvalidSample,
     MagSample,
 )
-from magsphere.pairing import History
+from magsphere.pairing import AlignmentConfig, History, StreamAligner
 from magsphere.persistence import PersistError, load_calibration, save_calibration
 from magsphere.service_config import ChecksSection
 
@@ -64,6 +77,78 @@ FAULTS = ("mag_wrong_sensor", "mag_duplicate", "mag_time_backwards", "mag_zero",
           "accel_zero", "accel_clock_resets", "gyro_wrong_sensor", "gyro_clock_resets",
           "heading_withheld_field")
 
+#: Oldest gyro sample (s before a raw sample) the gyro filter propagates with.
+GYRO_MAX_GAP_S = 1.0
+
+_IDENTITY = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+
+
+@dataclass(frozen=True)
+class VehicleCounters:
+    """Every counter of one vehicle (a snapshot; ``VehiclePipeline.snapshot``).
+
+    The status message carries them all: the fields named in :data:`FAULTS` under
+    ``faults``, the others under ``counters``.
+    """
+
+    # streams
+    mag_in: int = 0           # raw samples that reached the sample checks
+    accel_in: int = 0         # accelerometer samples that reached the checks
+    gyro_in: int = 0          # gyro samples that reached the checks
+    headings_out: int = 0     # raw samples answered with a heading output
+    level_assumed: int = 0    # headings computed without an accelerometer sample
+    # persistence
+    persisted: int = 0        # calibration records written
+    persist_failures: int = 0  # writes that failed (retried after PERSIST_RETRY_S)
+    mag_out_of_order: int = 0  # raw samples older than the one before
+    # alignment (magsphere.pairing.AlignmentCounters)
+    mag_held: int = 0
+    mag_hold_timeouts: int = 0
+    mag_hold_overflow: int = 0
+    imu_ahead_overflow: int = 0
+    # sample checks: refused or flagged, by reason (FAULTS)
+    mag_wrong_sensor: int = 0
+    mag_duplicate: int = 0
+    mag_time_backwards: int = 0
+    mag_zero: int = 0
+    mag_saturated: int = 0
+    mag_stuck: int = 0
+    mag_implausible: int = 0
+    mag_clock_resets: int = 0
+    mag_gaps: int = 0
+    mag_rate_changes: int = 0
+    mag_norm_reference_resets: int = 0
+    accel_wrong_sensor: int = 0
+    accel_zero: int = 0
+    accel_clock_resets: int = 0
+    gyro_wrong_sensor: int = 0
+    gyro_clock_resets: int = 0
+    heading_withheld_field: int = 0
+
+    def faults(self) -> dict[str, int]:
+        """The sample-check counters (the status's ``faults``)."""
+        return {k: getattr(self, k) for k in FAULTS}
+
+    def streams(self) -> dict[str, int]:
+        """Every other counter (the status's ``counters``)."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
+                if f.name not in _FAULT_SET}
+
+
+_FAULT_SET = frozenset(FAULTS)
+
+
+class MagAnswer(NamedTuple):
+    """What became of one raw sample taken by the pipeline."""
+
+    sample: MagSample  # in the body frame
+    #: The heading output answering it; None when it was not answered.
+    output: HeadingOutput | None
+    #: Why not (a drop counter: a FAULTS key, "invalid_mag", "internal_error").
+    dropped: str | None
+    #: It waited for its accelerometer sample (False: answered as it arrived).
+    waited: bool
+
 
 @dataclass(frozen=True)
 class VehicleSettings:
@@ -79,16 +164,27 @@ class VehicleSettings:
     declination_deg: float | None
     pair_max_gap_s: float
     checks: ChecksSection = ChecksSection()
+    #: Stream alignment thresholds (the reorder window, ...).
+    alignment: AlignmentConfig = AlignmentConfig()
+    #: Sensor-to-body (FRD) rotation of raw magnetometer values (``service.mount``).
+    mount: tuple[tuple[float, ...], ...] = _IDENTITY
+    #: The same for accelerometer and gyro values (``service.imu_mount``).
+    imu_mount: tuple[tuple[float, ...], ...] = _IDENTITY
 
 
 class VehiclePipeline:
-    """Estimator, stream pairing, heading (optionally gyro-fused) and persistence."""
+    """Estimator, stream alignment, sample checks, heading (optionally gyro-fused)
+    and persistence of one vehicle. ``now``: the monotonic clock (s)."""
 
-    def __init__(self, settings: VehicleSettings, now=time.monotonic) -> None:
+    def __init__(self, settings: VehicleSettings,
+                 now: Callable[[], float] = time.monotonic) -> None:
         self.settings = settings
         self._now = now
-        self.accel = History[AccelSample](max_age_s=5.0)
-        self.gyro = History[GyroSample](max_age_s=5.0)
+        self.aligner = StreamAligner(settings.alignment)
+        self.accel: History[AccelSample] = self.aligner.accel
+        self.gyro: History[GyroSample] = self.aligner.gyro
+        self._mount = _rotation(settings.mount)
+        self._imu_mount = _rotation(settings.imu_mount)
         self.filter = HeadingFilter(settings.gyro) if settings.gyro is not None else None
         self._gyro_t: float | None = None
         self.counters: dict[str, int] = {
@@ -172,7 +268,80 @@ class VehiclePipeline:
         self.persist_error = None
         self.counters["persisted"] += 1
 
-    # ----------------------------------------------------------------- inputs
+    # ------------------------------------------------------ frames as they arrive
+    def take_mag(self, s: MagSample, arrived_s: float) -> MagAnswer | None:
+        """A raw sample as it arrived (sensor frame; arrival on the monotonic clock).
+
+        Returns its answer when it is used now; when it waits for its accelerometer
+        sample, None, or the answer of the oldest held sample if the hold is full.
+        """
+        m = self._mount
+        if m is not None:
+            s = MagSample(s.t_s, s.seq, tuple(m @ np.asarray(s.field)), s.sensor_id)
+        al = self.aligner
+        if not al.must_wait(s.t_s, arrived_s):
+            return self._answer(s, False)
+        if al.hold(s, self._now()):
+            return self._answer(al.pop_held(), True)
+        return None
+
+    def take_accel(self, s: AccelSample, arrived_s: float) -> Iterator[MagAnswer]:
+        """An accelerometer sample as it arrived; yields the answers of the held raw
+        samples it lets through (those not newer than it), oldest first."""
+        m = self._imu_mount
+        if m is not None:
+            s = AccelSample(s.t_s, s.seq, tuple(m @ np.asarray(s.accel)), s.sensor_id)
+        al = self.aligner
+        early = al.keep_ahead("accel", s)
+        if early is not None:
+            self.on_accel(early)
+        for _ in range(al.accel_arrived(s.t_s, arrived_s)):
+            yield self._answer(al.pop_held(), True)
+
+    def take_gyro(self, s: GyroSample) -> None:
+        """A gyro sample as it arrived (kept until the raw stream reaches its time)."""
+        m = self._imu_mount
+        if m is not None:
+            s = GyroSample(s.t_s, s.seq, tuple(m @ np.asarray(s.gyro)), s.sensor_id)
+        early = self.aligner.keep_ahead("gyro", s)
+        if early is not None:
+            self.on_gyro(early)
+
+    def release_due(self, now_s: float) -> Iterator[MagAnswer]:
+        """Answers of the held raw samples whose wait ran out by now_s (all of
+        them with now_s = inf), oldest first."""
+        al = self.aligner
+        for _ in range(al.due_by(now_s)):
+            yield self._answer(al.pop_held(), True)
+
+    def hand_over_imu(self) -> None:
+        """Use every IMU sample still kept ahead of the raw stream (at shutdown)."""
+        for kind, s in self.aligner.imu_all():
+            self._imu_in(kind, s)
+
+    def _imu_in(self, kind: str, s: Any) -> None:
+        if kind == "accel":
+            self.on_accel(s)
+        else:
+            self.on_gyro(s)
+
+    def _answer(self, s: MagSample, waited: bool) -> MagAnswer:
+        """Use one raw sample after the IMU samples not newer than it."""
+        try:
+            for kind, imu in self.aligner.imu_until(s.t_s):
+                self._imu_in(kind, imu)
+            out = self.on_mag(s)
+        except InvalidSample as exc:
+            log.debug("%s: invalid mag sample: %s", self.settings.vehicle, exc)
+            return MagAnswer(s, None, "invalid_mag", waited)
+        except Exception:  # a bug must not stop the vehicle's service: count and go on
+            log.exception("%s: internal error on a mag sample", self.settings.vehicle)
+            return MagAnswer(s, None, "internal_error", waited)
+        if out is None:  # refused by a sample check ([checks])
+            return MagAnswer(s, None, self.last_fault or "mag_refused", waited)
+        return MagAnswer(s, out, None, waited)
+
+    # ------------------------------------------------- samples in time order
     def on_accel(self, s: AccelSample) -> None:
         self.counters["accel_in"] += 1
         if self._imu_ok("accel", s.sensor_id, s.t_s, self.accel):
@@ -272,7 +441,7 @@ class VehiclePipeline:
         else:
             self._norm2_ref = ref + NORM_REF_WEIGHT * (n2 - ref)
             self._implausible_run = 0
-        acc = self.accel.latest_not_newer(t, self.settings.pair_max_gap_s)
+        acc = self.aligner.accel_for(t, self.settings.pair_max_gap_s)
         est = self.estimator
         est.update(s.field, None if acc is None else acc.accel)
         cal = est.calibration
@@ -365,16 +534,22 @@ class VehiclePipeline:
               pitch: float) -> float:
         f = self.filter
         assert f is not None
-        g = self.gyro.latest_not_newer(t_s, 1.0)
+        g = self.aligner.gyro_for(t_s, GYRO_MAX_GAP_S)
         if g is not None:
             f.predict_to(t_s, yaw_rate(g.gyro, roll, pitch))
         f.update(t_s, heading, unc)
         return f.heading_deg if f.heading_deg is not None else heading
 
+    def snapshot(self) -> VehicleCounters:
+        """Every counter of the vehicle now."""
+        return VehicleCounters(**self.counters, **self.faults,
+                               **dataclasses.asdict(self.aligner.counters))
+
     def status(self) -> dict:
         """Counters and state for the status message (JSON-ready)."""
         st = self.estimator.status
         cal = self.estimator.calibration
+        snap = self.snapshot()
         d = {
             "vehicle": self.settings.vehicle,
             "state": st.state.value,
@@ -382,10 +557,11 @@ class VehiclePipeline:
             "message": st.message,
             "model": None if cal is None else cal.model.value,
             "heading_uncertainty_deg": None if cal is None else cal.heading_uncertainty_deg,
-            "estimator": {k: v for k, v in dataclasses.asdict(st).items()
-                          if isinstance(v, (int, float))},
-            "counters": dict(self.counters),
-            "faults": dict(self.faults),
+            # every number the estimator reports, nested records (its counters) too
+            "estimator": _numbers(dataclasses.asdict(st)),
+            "counters": snap.streams(),
+            "faults": snap.faults(),
+            "mag_waiting": self.aligner.waiting,
             "mag_rate_hz": self.mag_rate_hz,
             "persist_error": self.persist_error,
             "warm_start_error": self.warm_start_error,
@@ -396,6 +572,24 @@ class VehiclePipeline:
                                 "resets": self.filter.resets,
                                 "bias_rad_s": self.filter.bias_rad_s}
         return d
+
+
+def _numbers(d: dict) -> dict:
+    """The numbers of a dataclasses.asdict() dict, nested dicts kept (enums,
+    strings and None left out: they are reported by name elsewhere)."""
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out[k] = _numbers(v)
+        elif isinstance(v, (int, float)):
+            out[k] = v
+    return out
+
+
+def _rotation(m: tuple[tuple[float, ...], ...]) -> np.ndarray | None:
+    """A mount as an array; None for the identity (nothing to rotate)."""
+    a = np.array(m, dtype=float)
+    return None if np.allclose(a, np.eye(3)) else a
 
 
 def _correction(cal: Calibration) -> tuple[tuple[float, ...], tuple[float, ...]]:

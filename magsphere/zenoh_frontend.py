@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import logging
 import threading
-import time
 
 from magsphere.online.types import Calibration, HeadingOutput
 from magsphere.service import Frame, Service
@@ -76,7 +75,7 @@ class ZenohFrontend:
                  [key_for(t, vid) for _, t in streams])
 
     def _on_frame(self, kind: str, template: str):
-        submit, drop = self.service.submit, self.service.drop
+        submit, drop, clock_ns = self.service.submit, self.service.drop, self.service.clock_ns
         fleet, vehicle = self.fleet, self.cfg.service.vehicle
         vehicles: dict[str, str | None] = {}  # fleet: key -> vehicle id (no regex per frame)
         limit = 4 * self.cfg.service.max_vehicles
@@ -94,7 +93,7 @@ class ZenohFrontend:
             if vid is None:
                 drop("bad_key", key)
                 return
-            submit(Frame(kind, vid, payload, encoding, time.monotonic_ns()))
+            submit(Frame(kind, vid, payload, encoding, clock_ns()))
 
         return callback
 
@@ -136,7 +135,7 @@ class ZenohFrontend:
     def heading(self, vehicle: str, out: HeadingOutput) -> None:
         enc = wire.ENCODING_JSON if self.encoding == "json" else _HEADING_BINARY
         head = self._pub(vehicle, "heading", self.keys.heading, enc)
-        comp = self._compensated_out(vehicle, enc, time.monotonic())
+        comp = self._compensated_out(vehicle, enc, self.service.clock())
         if self.encoding == "json":
             head.put(wire.heading_to_json(out))
             if comp is not None:

@@ -12,6 +12,7 @@ import random
 import threading
 import time
 import uuid
+from collections import Counter
 from pathlib import Path
 
 import can
@@ -32,7 +33,9 @@ from magsphere.transport.can_io import (
     CanLink,
     CanSettings,
     DbcError,
+    DbcReason,
     FrameError,
+    FrameReason,
     RateLimiter,
     read_log,
     samples_from_log,
@@ -187,16 +190,20 @@ def test_codec_names_a_missing_signal_or_message(tmp_path: Path) -> None:
     assert line in text
     missing = tmp_path / "missing-signal.dbc"
     missing.write_text(text.replace(line, ""))
-    with pytest.raises(DbcError, match=r"MagRaw \(0x100\) has no signal 'mz'"):
+    with pytest.raises(DbcError, match=r"MagRaw \(0x100\) has no signal 'mz'") as info:
         CanCodec(missing)
+    assert info.value.reason is DbcReason.MISSING_SIGNAL
     cut = tmp_path / "cut.dbc"
     cut.write_text(text.replace(line, " SG_ mz : 32|16\n"))
-    with pytest.raises(DbcError, match=r"cut.dbc: cannot load DBC: .*line 43"):
+    with pytest.raises(DbcError, match=r"cut.dbc: cannot load DBC: .*line 43") as info:
         CanCodec(cut)
-    with pytest.raises(DbcError, match=r"no message 'Compass'"):
+    assert info.value.reason is DbcReason.UNREADABLE
+    with pytest.raises(DbcError, match=r"no message 'Compass'") as info:
         CanCodec(mag_message="Compass")
-    with pytest.raises(DbcError, match="not found"):
+    assert info.value.reason is DbcReason.MISSING_MESSAGE
+    with pytest.raises(DbcError, match="not found") as info:
         CanCodec(tmp_path / "missing.dbc")
+    assert info.value.reason is DbcReason.NOT_FOUND
 
 
 # --------------------------------------------------------------------------- codec
@@ -354,9 +361,9 @@ def test_own_output_frames_decode_to_none(codec) -> None:
 
 def test_link_delivers_good_and_bad_frames(db, channel) -> None:
     got: list = []
-    bad: list[tuple[str, can.Message | None]] = []
+    bad: list[tuple[FrameError, can.Message | None]] = []
     link = CanLink(virtual_settings(channel, recv_timeout_s=0.05))
-    link.start(got.append, lambda text, msg: bad.append((text, msg)))
+    link.start(got.append, lambda err, msg: bad.append((err, msg)))
     try:
         faulty = [m for m, _ in bad_frames(db)] + [
             can.Message(arbitration_id=0x102, is_extended_id=False, data=bytes(2)),
@@ -387,7 +394,9 @@ def test_link_delivers_good_and_bad_frames(db, channel) -> None:
     assert c["frames_bad_by_reason"][REASON_DLC] == 3
     assert c["frames_bad_by_reason"][REASON_ID_TYPE] == 2
     assert c["bus_errors"] == 0 and c["reconnects"] == 0
-    assert all(text.split(":")[0] in c["frames_bad_by_reason"] for text, _ in bad)
+    # the callback gets the error itself: its reason code, the frame it is about
+    assert Counter(err.reason for err, _ in bad) == c["frames_bad_by_reason"]
+    assert all(isinstance(err.reason, FrameReason) and msg is not None for err, msg in bad)
 
 
 def test_callback_errors_are_counted_not_fatal(db, channel) -> None:
@@ -399,7 +408,7 @@ def test_callback_errors_are_counted_not_fatal(db, channel) -> None:
         got.append(sample)
 
     with CanLink(virtual_settings(channel, recv_timeout_s=0.05)) as link:
-        link.start(on_sample, lambda text, msg: None)
+        link.start(on_sample, lambda err, msg: None)
         with virtual_bus(channel) as tx:
             for i in range(10):
                 tx.send(mag_frame(db, i))
@@ -469,7 +478,7 @@ def test_link_survives_bus_errors(db) -> None:
     )  # fmt: skip
     got: list[MagSample] = []
     with CanLink(settings, bus_factory=factory) as link:
-        link.start(got.append, lambda text, msg: None)
+        link.start(got.append, lambda err, msg: None)
         assert wait_for(lambda: len(got) == 20)
         link.stop()
         c = link.counters

@@ -41,7 +41,7 @@ from magsphere import cli, simulate
 from magsphere.can_frontend import CanFrontend
 from magsphere.geomag import field_at
 from magsphere.persistence import load_calibration, save_calibration
-from magsphere.service import Frame, Service, wire_reason
+from magsphere.service import Frame, Service
 from magsphere.service_config import (
     CanSection,
     LocationSection,
@@ -488,7 +488,7 @@ def test_raw_sample_waits_for_the_accelerometer_sample_of_its_time() -> None:
     for fa, fm in _frames(drive):
         ref_svc.process(fa)
         assert ref_svc.process(fm) is ref.outs[-1]  # in order: nothing waits
-    assert ref_svc.counters["mag_held"] == 0
+    assert ref_svc.status()["mag_held"] == 0
     assert ref.outs[-1].state == "accepted" and not any(o.level_assumed for o in ref.outs[1:])
 
     swapped_svc, swapped = _order_service()
@@ -496,7 +496,7 @@ def test_raw_sample_waits_for_the_accelerometer_sample_of_its_time() -> None:
         swapped_svc.process(fm)
         swapped_svc.process(fa)
     assert swapped.outs == ref.outs
-    assert swapped_svc.counters["mag_held"] == len(drive.rec)
+    assert swapped_svc.status()["mag_held"] == len(drive.rec)
 
     pairs = list(_frames(drive))
 
@@ -531,8 +531,8 @@ def test_raw_samples_do_not_wait_for_a_stream_with_other_timestamps() -> None:
         for fa, fm in _frames(drive, offset):
             svc.process(fa)
             svc.process(fm)
-        assert svc.counters["mag_held"] <= 1, offset  # before the period is known
-        assert svc.counters["mag_hold_timeouts"] == 0, offset
+        assert svc.status()["mag_held"] <= 1, offset  # before the period is known
+        assert svc.status()["mag_hold_timeouts"] == 0, offset
         assert len(sink.outs) == len(drive.rec)
 
 
@@ -584,7 +584,7 @@ def test_held_raw_samples_are_used_when_the_wait_runs_out() -> None:
     assert len(sink.outs) == 10 and svc.status()["mag_waiting"] == 5
     svc.release_due(time.monotonic() + 1.0)
     assert [o.seq for o in sink.outs] == list(range(15))
-    assert svc.counters["mag_hold_timeouts"] == 5 and svc.status()["mag_waiting"] == 0
+    assert svc.status()["mag_hold_timeouts"] == 5 and svc.status()["mag_waiting"] == 0
     # without waiting (reorder_window_s = 0) the sample is used at once
     svc0, sink0 = _order_service(window=0.0)
     svc0.process(pairs[0][1])
@@ -692,7 +692,7 @@ def test_wire_reasons_of_every_malformed_frame() -> None:
     for kind, enc, payload, key in _bad_frames():
         with pytest.raises(wire.WireError) as exc:
             wire.decode_payload(kind, payload, None if enc == "zenoh/bytes" else enc)
-        assert f"bad_{kind}_frame:{wire_reason(exc.value)}" == key, str(exc.value)
+        assert f"bad_{kind}_frame:{exc.value.reason.value}" == key, str(exc.value)
         assert svc.process(Frame(kind, "u", payload, None if enc == "zenoh/bytes" else enc)) is None
         expected[key] = expected.get(key, 0) + 1
     assert dict(svc.dropped) == expected

@@ -7,8 +7,9 @@ Three parts, each usable alone:
   :class:`~online.types.GyroSample`) and :class:`~online.types.HeadingOutput`
   into ``Heading`` and ``CompensatedField`` frames, using the DBC
   (``configs/magsphere.dbc`` unless configured otherwise). Every frame that
-  cannot be used raises :class:`FrameError`, whose text starts with one of the
-  ``REASON_*`` strings (``"wrong dlc: ..."``), so callers can count by reason.
+  cannot be used raises :class:`FrameError`, whose ``reason`` (a
+  :class:`FrameReason`, also the start of its text: ``"wrong dlc: ..."``) callers
+  count by.
 - :class:`CanLink` owns one python-can bus and a receive thread. A bus error on
   receive or send is counted, the bus is shut down and reopened after
   ``reconnect_delay_s`` (doubling on every failed attempt, up to
@@ -40,6 +41,7 @@ absolute value is not reliable, their spacing is.
 
 from __future__ import annotations
 
+import enum
 import importlib.resources
 import logging
 import math
@@ -71,7 +73,9 @@ __all__ = [
     "CanLink",
     "CanSettings",
     "DbcError",
+    "DbcReason",
     "FrameError",
+    "FrameReason",
     "RateLimiter",
     "Sample",
     "open_bus",
@@ -89,16 +93,50 @@ DEFAULT_DBC_PATH = Path(str(importlib.resources.files("magsphere.configs") / "ma
 #: An input sample decoded from a frame.
 Sample = MagSample | AccelSample | GyroSample
 
-# Reasons a frame or a log record is not used; FrameError text starts with one of them.
-REASON_ERROR_FRAME = "error frame"
-REASON_REMOTE_FRAME = "remote frame"
-REASON_UNKNOWN_ID = "unknown id"
-REASON_ID_TYPE = "id type mismatch"
-REASON_DLC = "wrong dlc"
-REASON_OUT_OF_RANGE = "out of range"
-REASON_INVALID = "invalid sample"
-REASON_TRUNCATED_LOG = "truncated log"
-REASON_CORRUPT_LOG = "corrupt log"
+
+
+class FrameReason(enum.StrEnum):
+    """Why a frame or a log record is not used: the code a :class:`FrameError`
+    carries. A str enum: the value is the words that start the FrameError text and
+    key ``frames_bad_by_reason``; :attr:`code` is the same as an identifier
+    (``wrong_dlc``), for counter names."""
+
+    ERROR_FRAME = "error frame"
+    REMOTE_FRAME = "remote frame"
+    UNKNOWN_ID = "unknown id"
+    ID_TYPE = "id type mismatch"
+    DLC = "wrong dlc"
+    OUT_OF_RANGE = "out of range"
+    INVALID = "invalid sample"
+    TRUNCATED_LOG = "truncated log"
+    CORRUPT_LOG = "corrupt log"
+
+    @property
+    def code(self) -> str:
+        """The reason as an identifier: ``wrong_dlc``, ``id_type_mismatch``, ..."""
+        return self.value.replace(" ", "_")
+
+
+# The reasons under their former names (FrameError.reason is one of them).
+REASON_ERROR_FRAME = FrameReason.ERROR_FRAME
+REASON_REMOTE_FRAME = FrameReason.REMOTE_FRAME
+REASON_UNKNOWN_ID = FrameReason.UNKNOWN_ID
+REASON_ID_TYPE = FrameReason.ID_TYPE
+REASON_DLC = FrameReason.DLC
+REASON_OUT_OF_RANGE = FrameReason.OUT_OF_RANGE
+REASON_INVALID = FrameReason.INVALID
+REASON_TRUNCATED_LOG = FrameReason.TRUNCATED_LOG
+REASON_CORRUPT_LOG = FrameReason.CORRUPT_LOG
+
+
+class DbcReason(enum.Enum):
+    """Why a DBC cannot be used (the code a :class:`DbcError` carries)."""
+
+    NOT_FOUND = "not_found"            # no file at the path
+    UNREADABLE = "unreadable"          # cantools cannot parse it
+    MISSING_MESSAGE = "missing_message"  # a configured message name is not in it
+    MISSING_SIGNAL = "missing_signal"  # a message lacks a signal the codec needs
+    MISSING_CHOICES = "missing_choices"  # a signal lacks the value names (VAL_) needed
 
 # Signal names the codec relies on, per message role.
 _VECTOR_SIGNALS = {
@@ -136,18 +174,24 @@ _BLF_HEADER_SIZE = 144
 class FrameError(ValueError):
     """A CAN frame (or log record) that cannot be used.
 
-    ``reason`` is one of the ``REASON_*`` strings, ``detail`` says what was wrong;
-    ``str(err)`` is ``"<reason>: <detail>"``.
+    ``reason`` is a :class:`FrameReason` (the ``REASON_*`` names), ``detail`` says
+    what was wrong; ``str(err)`` is ``"<reason>: <detail>"``. Count by ``reason``,
+    never by the text.
     """
 
-    def __init__(self, reason: str, detail: str) -> None:
+    def __init__(self, reason: FrameReason, detail: str) -> None:
         super().__init__(f"{reason}: {detail}")
-        self.reason = reason
+        self.reason = FrameReason(reason)
         self.detail = detail
 
 
 class DbcError(ValueError):
-    """The DBC cannot be loaded or lacks a message or signal the codec needs."""
+    """The DBC cannot be loaded or lacks a message or signal the codec needs;
+    ``reason`` (a :class:`DbcReason`) says which."""
+
+    def __init__(self, message: str, *, reason: DbcReason) -> None:
+        super().__init__(message)
+        self.reason = reason
 
 
 # --------------------------------------------------------------------------- settings
@@ -234,9 +278,10 @@ class CanCodec:
         try:
             self.db = cantools.database.load_file(str(path))
         except FileNotFoundError:
-            raise DbcError(f"{path}: DBC file not found") from None
+            raise DbcError(f"{path}: DBC file not found", reason=DbcReason.NOT_FOUND) from None
         except Exception as exc:  # cantools raises several types for bad files
-            raise DbcError(f"{path}: cannot load DBC: {exc}") from None
+            raise DbcError(f"{path}: cannot load DBC: {exc}",
+                           reason=DbcReason.UNREADABLE) from None
         names = {
             "mag": mag_message,
             "accel": accel_message,
@@ -250,13 +295,15 @@ class CanCodec:
                 message = self.db.get_message_by_name(name)
             except KeyError:
                 known = ", ".join(sorted(m.name for m in self.db.messages)) or "none"
-                raise DbcError(f"{path}: no message {name!r} ({role}); messages: {known}") from None
+                raise DbcError(f"{path}: no message {name!r} ({role}); messages: {known}",
+                               reason=DbcReason.MISSING_MESSAGE) from None
             have = {s.name for s in message.signals}
             for signal in _REQUIRED_SIGNALS[role]:
                 if signal not in have:
                     raise DbcError(
                         f"{path}: message {name} (0x{message.frame_id:X}) has no signal "
-                        f"{signal!r}; signals: {', '.join(sorted(have)) or 'none'}"
+                        f"{signal!r}; signals: {', '.join(sorted(have)) or 'none'}",
+                        reason=DbcReason.MISSING_SIGNAL,
                     )
             self._messages[role] = message
         self.path = path
@@ -291,7 +338,8 @@ class CanCodec:
         if missing:
             raise DbcError(
                 f"{self.path}: signal {message}.{signal} needs value names (VAL_) for "
-                f"{', '.join(missing)}"
+                f"{', '.join(missing)}",
+                reason=DbcReason.MISSING_CHOICES,
             )
         return mapping
 
@@ -547,7 +595,7 @@ def open_bus(settings: CanSettings) -> can.BusABC:
 CAN_ERR_BUSOFF = 0x40
 
 SampleCallback = Callable[[Sample], None]
-BadFrameCallback = Callable[[str, "can.Message | None"], None]
+BadFrameCallback = Callable[["FrameError", "can.Message | None"], None]
 
 
 class CanLink:
@@ -555,7 +603,7 @@ class CanLink:
 
     ``start(on_sample, on_bad)`` runs the receive thread: every frame is decoded
     with the codec; samples go to ``on_sample``, unusable frames to
-    ``on_bad(text, msg)`` where text is the FrameError text ("wrong dlc: ...").
+    ``on_bad(error, msg)`` with the :class:`FrameError` (its ``reason`` to count by).
     Frames of DBC messages that are not inputs are counted as ``frames_ignored``.
     Callback exceptions are logged and counted (``callback_errors``).
 
@@ -766,7 +814,7 @@ class CanLink:
                 log.warning("bad CAN frame (further ones of this kind at debug): %s", exc)
             else:
                 log.debug("bad CAN frame: %s", exc)
-            self._call(on_bad, str(exc), msg)
+            self._call(on_bad, exc, msg)
             return
         if sample is None:
             with self._lock:

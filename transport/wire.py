@@ -46,7 +46,8 @@ __all__ = [
     "KIND_ACCEL",
     "KIND_GYRO", "KIND_HEADING", "KIND_MAG", "MAGIC", "MAX_PAYLOAD", "SCHEMA_ACCEL",
     "SCHEMA_GYRO", "SCHEMA_HEADING", "SCHEMA_MAG", "SUPPORTED_VERSIONS", "WIRE_VERSION",
-    "WireError", "accel_from_json", "accel_to_json", "binary_encoding", "calibration_from_json",
+    "WireError", "WireReason", "accel_from_json", "accel_to_json", "binary_encoding",
+    "calibration_from_json",
     "calibration_to_json", "decode_accel", "decode_accel_payload", "decode_any", "decode_gyro",
     "decode_gyro_payload", "decode_heading", "decode_heading_payload", "decode_mag",
     "decode_mag_payload", "decode_payload", "encode_accel", "encode_gyro", "encode_heading",
@@ -55,8 +56,34 @@ __all__ = [
 ]
 
 
+class WireReason(enum.Enum):
+    """Why a payload cannot be decoded (or a value encoded): the code a
+    :class:`WireError` carries, set where the fault is found. The service counts a
+    dropped frame as ``bad_<kind>_frame:<reason.value>``."""
+
+    TOO_LARGE = "too_large"        # over MAX_PAYLOAD, refused before parsing
+    WRONG_SIZE = "wrong_size"      # a binary frame shorter or longer than its kind's size
+    BAD_VERSION = "bad_version"    # a wire version this build does not read
+    BAD_FORMAT = "bad_format"      # neither a binary frame (bad magic) nor JSON
+    WRONG_KIND = "wrong_kind"      # a frame of another kind (an accel frame on the raw key)
+    NOT_FINITE = "not_finite"      # NaN, infinity or a number out of range
+    MISSING_KEY = "missing_key"    # a JSON key of the contract is absent
+    BAD_JSON = "bad_json"          # not UTF-8, not JSON, duplicate key, not an object
+    BAD_VALUE = "bad_value"        # a value of the wrong type, length or range
+    CANNOT_ENCODE = "cannot_encode"  # encoder side: a value that has no wire form
+    INVALID = "invalid"            # anything else (an unknown payload kind asked for)
+
+
 class WireError(ValueError):
-    """A payload that cannot be decoded (or a value that cannot be encoded)."""
+    """A payload that cannot be decoded (or a value that cannot be encoded).
+
+    ``reason`` (a :class:`WireReason`) says why, for counting; the message says
+    what was wrong, for people. Decisions use the reason, never the message.
+    """
+
+    def __init__(self, message: str, *, reason: WireReason = WireReason.INVALID) -> None:
+        super().__init__(message)
+        self.reason = reason
 
 
 # ---------------------------------------------------------------------------
@@ -155,13 +182,22 @@ def _payload_bytes(data: Any, ctx: str) -> bytes:
     """Bytes of a binary payload, size-checked before anything is copied or parsed."""
     if isinstance(data, memoryview):
         if data.nbytes > MAX_PAYLOAD:
-            raise WireError(f"{ctx}: payload too large: {data.nbytes} bytes > {MAX_PAYLOAD}")
+            raise WireError(
+                f"{ctx}: payload too large: {data.nbytes} bytes > {MAX_PAYLOAD}",
+                reason=WireReason.TOO_LARGE,
+            )
         return data.tobytes()
     if isinstance(data, (bytes, bytearray)):
         if len(data) > MAX_PAYLOAD:
-            raise WireError(f"{ctx}: payload too large: {len(data)} bytes > {MAX_PAYLOAD}")
+            raise WireError(
+                f"{ctx}: payload too large: {len(data)} bytes > {MAX_PAYLOAD}",
+                reason=WireReason.TOO_LARGE,
+            )
         return bytes(data)
-    raise WireError(f"{ctx}: payload must be bytes, got {type(data).__name__}")
+    raise WireError(
+        f"{ctx}: payload must be bytes, got {type(data).__name__}",
+        reason=WireReason.BAD_VALUE,
+    )
 
 
 def _kind_code(kind: Any) -> int:
@@ -170,7 +206,8 @@ def _kind_code(kind: Any) -> int:
     if isinstance(kind, int) and not isinstance(kind, bool) and kind in _KIND_NAMES:
         return kind
     raise WireError(
-        f"unknown payload kind {_short(kind)} (known: {', '.join(_KIND_BY_NAME)})"
+        f"unknown payload kind {_short(kind)} (known: {', '.join(_KIND_BY_NAME)})",
+        reason=WireReason.INVALID,
     )
 
 
@@ -184,13 +221,22 @@ def binary_encoding(kind: int | str) -> str:
 
 def _enc_float(value: Any, ctx: str, name: str) -> float:
     if isinstance(value, (bool, str, bytes)) or value is None:
-        raise WireError(f"{ctx}: {name} must be a number, got {_short(value)}")
+        raise WireError(
+            f"{ctx}: {name} must be a number, got {_short(value)}",
+            reason=WireReason.BAD_VALUE,
+        )
     try:
         f = float(value)
     except (TypeError, ValueError, OverflowError):
-        raise WireError(f"{ctx}: {name} must be a number, got {_short(value)}") from None
+        raise WireError(
+            f"{ctx}: {name} must be a number, got {_short(value)}",
+            reason=WireReason.BAD_VALUE,
+        ) from None
     if not math.isfinite(f):
-        raise WireError(f"{ctx}: {name} is not finite: out of range ({f!r})")
+        raise WireError(
+            f"{ctx}: {name} is not finite: out of range ({f!r})",
+            reason=WireReason.NOT_FINITE,
+        )
     return f
 
 
@@ -199,19 +245,31 @@ def _enc_f32(value: Any, ctx: str, name: str) -> float:
     try:
         _F32.pack(f)
     except (OverflowError, struct.error):
-        raise WireError(f"{ctx}: {name} = {f!r} is out of float32 range") from None
+        raise WireError(
+            f"{ctx}: {name} = {f!r} is out of float32 range",
+            reason=WireReason.CANNOT_ENCODE,
+        ) from None
     return f
 
 
 def _enc_uint(value: Any, ctx: str, name: str, limit: int) -> int:
     if isinstance(value, bool):
-        raise WireError(f"{ctx}: {name} must be an integer, got {value!r}")
+        raise WireError(
+            f"{ctx}: {name} must be an integer, got {value!r}",
+            reason=WireReason.BAD_VALUE,
+        )
     try:
         n = operator.index(value)
     except TypeError:
-        raise WireError(f"{ctx}: {name} must be an integer, got {_short(value)}") from None
+        raise WireError(
+            f"{ctx}: {name} must be an integer, got {_short(value)}",
+            reason=WireReason.BAD_VALUE,
+        ) from None
     if not 0 <= n <= limit:
-        raise WireError(f"{ctx}: {name} must be in 0..{limit}, got {n}")
+        raise WireError(
+            f"{ctx}: {name} must be in 0..{limit}, got {n}",
+            reason=WireReason.BAD_VALUE,
+        )
     return n
 
 
@@ -220,7 +278,8 @@ def _enc_state(value: Any, ctx: str) -> str:
         value = value.value
     if not isinstance(value, str) or value not in STATE_CODES:
         raise WireError(
-            f"{ctx}: state must be one of {', '.join(STATE_CODES)}, got {_short(value)}"
+            f"{ctx}: state must be one of {', '.join(STATE_CODES)}, got {_short(value)}",
+            reason=WireReason.BAD_VALUE,
         )
     return str.__str__(value)
 
@@ -229,7 +288,10 @@ def _enc_units(value: Any, ctx: str) -> str:
     if isinstance(value, enum.Enum):
         value = value.value
     if not isinstance(value, str) or not value:
-        raise WireError(f"{ctx}: units must be a non-empty string, got {_short(value)}")
+        raise WireError(
+            f"{ctx}: units must be a non-empty string, got {_short(value)}",
+            reason=WireReason.BAD_VALUE,
+        )
     return str.__str__(value)
 
 
@@ -237,9 +299,15 @@ def _enc_vec(value: Any, ctx: str, name: str, f32: bool) -> tuple[float, float, 
     try:
         items = list(value)
     except TypeError:
-        raise WireError(f"{ctx}: {name} must be 3 numbers, got {_short(value)}") from None
+        raise WireError(
+            f"{ctx}: {name} must be 3 numbers, got {_short(value)}",
+            reason=WireReason.BAD_VALUE,
+        ) from None
     if len(items) != 3:
-        raise WireError(f"{ctx}: {name} must be 3 numbers, got {len(items)}")
+        raise WireError(
+            f"{ctx}: {name} must be 3 numbers, got {len(items)}",
+            reason=WireReason.BAD_VALUE,
+        )
     check = _enc_f32 if f32 else _enc_float
     x, y, z = (check(v, ctx, f"{name}[{i}]") for i, v in enumerate(items))
     return (x, y, z)
@@ -253,7 +321,10 @@ def _enc_opt(value: Any, ctx: str, name: str, f32: bool) -> float | None:
 
 def _check_type(obj: Any, cls: type, ctx: str) -> None:
     if not isinstance(obj, cls):
-        raise WireError(f"{ctx}: expected {cls.__name__}, got {type(obj).__name__}")
+        raise WireError(
+            f"{ctx}: expected {cls.__name__}, got {type(obj).__name__}",
+            reason=WireReason.CANNOT_ENCODE,
+        )
 
 
 # ---------------------------------------------------------------------------
@@ -265,34 +336,46 @@ def _frame(data: Any, kind: int | None) -> tuple[bytes, int]:
     ctx = f"{_KIND_NAMES[kind]} frame" if kind is not None else "frame"
     b = _payload_bytes(data, ctx)
     if len(b) < _HEADER.size:
-        raise WireError(f"{ctx}: too short: {len(b)} bytes, the header alone is {_HEADER.size}")
+        raise WireError(
+            f"{ctx}: too short: {len(b)} bytes, the header alone is {_HEADER.size}",
+            reason=WireReason.WRONG_SIZE,
+        )
     magic, version, got = _HEADER.unpack_from(b)
     if magic != MAGIC:
-        raise WireError(f"{ctx}: bad magic {magic!r}, expected {MAGIC!r}")
+        raise WireError(
+            f"{ctx}: bad magic {magic!r}, expected {MAGIC!r}",
+            reason=WireReason.BAD_FORMAT,
+        )
     if version not in SUPPORTED_VERSIONS:
         supported = ", ".join(str(v) for v in SUPPORTED_VERSIONS)
         raise WireError(
-            f"{ctx}: unsupported wire version {version} (supported versions: {supported})"
+            f"{ctx}: unsupported wire version {version} (supported versions: {supported})",
+            reason=WireReason.BAD_VERSION,
         )
     if got not in _KIND_NAMES:
         known = ", ".join(f"{k} {n}" for k, n in _KIND_NAMES.items())
-        raise WireError(f"{ctx}: unknown frame kind {got} (known: {known})")
+        raise WireError(
+            f"{ctx}: unknown frame kind {got} (known: {known})",
+            reason=WireReason.WRONG_KIND,
+        )
     if kind is not None and got != kind:
         raise WireError(
             f"{ctx}: wrong kind: expected {kind} ({_KIND_NAMES[kind]}), "
-            f"got {got} ({_KIND_NAMES[got]})"
+            f"got {got} ({_KIND_NAMES[got]})",
+            reason=WireReason.WRONG_KIND,
         )
     size = FRAME_SIZES[got]
     if len(b) != size:
         raise WireError(
-            f"{_KIND_NAMES[got]} frame: wrong size: must be exactly {size} bytes, got {len(b)}"
+            f"{_KIND_NAMES[got]} frame: wrong size: must be exactly {size} bytes, got {len(b)}",
+            reason=WireReason.WRONG_SIZE,
         )
     return b, got
 
 
 def _dec_finite(value: float, ctx: str, name: str) -> float:
     if not math.isfinite(value):
-        raise WireError(f"{ctx}: {name} is not finite ({value!r})")
+        raise WireError(f"{ctx}: {name} is not finite ({value!r})", reason=WireReason.NOT_FINITE)
     return value
 
 
@@ -341,7 +424,7 @@ def _decode_vec(kind: int, b: bytes) -> Any:
     try:
         return cls(t, seq, (x, y, z), sid)
     except InvalidSample as exc:  # not reachable after the checks above; kept as a guard
-        raise WireError(f"{ctx}: {exc}") from None
+        raise WireError(f"{ctx}: {exc}", reason=WireReason.BAD_VALUE) from None
 
 
 def encode_mag(sample: MagSample) -> bytes:
@@ -457,11 +540,20 @@ def _decode_heading_body(b: bytes) -> HeadingOutput:
         b, _HEADER.size
     )
     if flags & _FLAGS_RESERVED:
-        raise WireError(f"{ctx}: reserved flag bits set (flags = 0x{flags:02x})")
+        raise WireError(
+            f"{ctx}: reserved flag bits set (flags = 0x{flags:02x})",
+            reason=WireReason.BAD_VALUE,
+        )
     if state not in _STATE_NAMES:
-        raise WireError(f"{ctx}: unknown state code {state} (known: 0..3)")
+        raise WireError(
+            f"{ctx}: unknown state code {state} (known: 0..3)",
+            reason=WireReason.BAD_VALUE,
+        )
     if units not in _UNITS_NAMES:
-        raise WireError(f"{ctx}: unknown units code {units} (known: 0..4, 255)")
+        raise WireError(
+            f"{ctx}: unknown units code {units} (known: 0..4, 255)",
+            reason=WireReason.BAD_VALUE,
+        )
     _dec_finite(t, ctx, "t_s")
     heading = _dec_finite(h, ctx, "heading_deg") if flags & FLAG_HEADING_VALID else None
     true_heading = (
@@ -500,14 +592,14 @@ def decode_any(data: bytes) -> MagSample | AccelSample | GyroSample | HeadingOut
 
 
 def _reject_constant(name: str) -> Any:
-    raise WireError(f"non-finite number {name} is not allowed")
+    raise WireError(f"non-finite number {name} is not allowed", reason=WireReason.NOT_FINITE)
 
 
 def _no_duplicates(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for key, value in pairs:
         if key in out:
-            raise WireError(f"duplicate key {_short(key)}")
+            raise WireError(f"duplicate key {_short(key)}", reason=WireReason.BAD_JSON)
         out[key] = value
     return out
 
@@ -516,14 +608,17 @@ def _parse_json(data: Any, ctx: str) -> Any:
     """Parse JSON text strictly: size bound, UTF-8, no NaN/Infinity, no duplicate keys."""
     if isinstance(data, str):
         if len(data) > MAX_PAYLOAD:
-            raise WireError(f"{ctx}: payload too large: {len(data)} characters > {MAX_PAYLOAD}")
+            raise WireError(
+                f"{ctx}: payload too large: {len(data)} characters > {MAX_PAYLOAD}",
+                reason=WireReason.TOO_LARGE,
+            )
         text = data
     else:
         raw = _payload_bytes(data, ctx)
         try:
             text = raw.decode("utf-8")
         except UnicodeDecodeError as exc:
-            raise WireError(f"{ctx}: not valid UTF-8: {exc}") from None
+            raise WireError(f"{ctx}: not valid UTF-8: {exc}", reason=WireReason.BAD_JSON) from None
     try:
         # floats parse in C; an out-of-range literal (1e999) becomes inf and is then
         # refused by the finiteness check of every number read
@@ -531,35 +626,44 @@ def _parse_json(data: Any, ctx: str) -> Any:
             text, parse_constant=_reject_constant, object_pairs_hook=_no_duplicates,
         )
     except WireError as exc:
-        raise WireError(f"{ctx}: {exc}") from None
+        raise WireError(f"{ctx}: {exc}", reason=exc.reason) from None
     except json.JSONDecodeError as exc:
-        raise WireError(f"{ctx}: invalid JSON: {exc}") from None
+        raise WireError(f"{ctx}: invalid JSON: {exc}", reason=WireReason.BAD_JSON) from None
     except (ValueError, RecursionError) as exc:  # e.g. an integer of more than 4300 digits
-        raise WireError(f"{ctx}: invalid JSON: {exc}") from None
+        raise WireError(f"{ctx}: invalid JSON: {exc}", reason=WireReason.BAD_JSON) from None
 
 
 def _json_object(data: Any, ctx: str) -> dict[str, Any]:
     obj = _parse_json(data, ctx)
     if not isinstance(obj, dict):
-        raise WireError(f"{ctx}: expected a JSON object, got {_json_type(obj)}")
+        raise WireError(
+            f"{ctx}: expected a JSON object, got {_json_type(obj)}",
+            reason=WireReason.BAD_JSON,
+        )
     return obj
 
 
 def _key(obj: dict[str, Any], key: str, ctx: str) -> Any:
     if key not in obj:
-        raise WireError(f"{ctx}: missing key {key!r}")
+        raise WireError(f"{ctx}: missing key {key!r}", reason=WireReason.MISSING_KEY)
     return obj[key]
 
 
 def _json_number(value: Any, ctx: str, name: str) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise WireError(f"{ctx}: {name} must be a number, got {_json_type(value)}")
+        raise WireError(
+            f"{ctx}: {name} must be a number, got {_json_type(value)}",
+            reason=WireReason.BAD_VALUE,
+        )
     try:
         f = float(value)
     except OverflowError:
-        raise WireError(f"{ctx}: {name} is out of range") from None
+        raise WireError(f"{ctx}: {name} is out of range", reason=WireReason.NOT_FINITE) from None
     if not math.isfinite(f):
-        raise WireError(f"{ctx}: {name} is not finite: out of range ({f!r})")
+        raise WireError(
+            f"{ctx}: {name} is not finite: out of range ({f!r})",
+            reason=WireReason.NOT_FINITE,
+        )
     return f
 
 
@@ -571,19 +675,27 @@ def _json_uint(value: Any, ctx: str, name: str, limit: int) -> int:
     if isinstance(value, bool) or not isinstance(value, int):
         raise WireError(
             f"{ctx}: {name} must be a non-negative integer, got {_json_type(value)} "
-            f"{_short(value)}"
+            f"{_short(value)}",
+            reason=WireReason.BAD_VALUE,
         )
     if not 0 <= value <= limit:
-        raise WireError(f"{ctx}: {name} must be in 0..{limit}, got {_short(value)}")
+        raise WireError(
+            f"{ctx}: {name} must be in 0..{limit}, got {_short(value)}",
+            reason=WireReason.BAD_VALUE,
+        )
     return value
 
 
 def _json_vec(value: Any, ctx: str, name: str) -> tuple[float, float, float]:
     if not isinstance(value, list):
-        raise WireError(f"{ctx}: {name} must be an array of 3 numbers, got {_json_type(value)}")
+        raise WireError(
+            f"{ctx}: {name} must be an array of 3 numbers, got {_json_type(value)}",
+            reason=WireReason.BAD_VALUE,
+        )
     if len(value) != 3:
         raise WireError(
-            f"{ctx}: {name} must be an array of 3 numbers, got {len(value)} elements"
+            f"{ctx}: {name} must be an array of 3 numbers, got {len(value)} elements",
+            reason=WireReason.BAD_VALUE,
         )
     x, y, z = (_json_number(v, ctx, f"{name}[{i}]") for i, v in enumerate(value))
     return (x, y, z)
@@ -596,7 +708,7 @@ def _dumps(obj: Any, indent: int | None = None) -> bytes:
             separators=None if indent is not None else (",", ":"),
         )
     except (TypeError, ValueError, RecursionError) as exc:
-        raise WireError(f"cannot write JSON: {exc}") from None
+        raise WireError(f"cannot write JSON: {exc}", reason=WireReason.CANNOT_ENCODE) from None
     return text.encode("utf-8")
 
 
@@ -666,7 +778,7 @@ def _vec_from_json_strict(kind: int, data: Any) -> Any:
     try:
         return cls(t, seq, vec, sid)
     except InvalidSample as exc:  # not reachable after the checks above; kept as a guard
-        raise WireError(f"{ctx}: {exc}") from None
+        raise WireError(f"{ctx}: {exc}", reason=WireReason.BAD_VALUE) from None
 
 
 def mag_to_json(sample: MagSample) -> bytes:
@@ -801,16 +913,23 @@ def heading_from_json(data: bytes | str) -> HeadingOutput:
     if not isinstance(state, str) or state not in STATE_CODES:
         raise WireError(
             f"{ctx}: state must be one of {', '.join(STATE_CODES)}, got "
-            f"{_json_type(state)} {_short(state)}"
+            f"{_json_type(state)} {_short(state)}",
+            reason=WireReason.BAD_VALUE,
         )
     fld_raw = _key(obj, "field", ctx)
     fld = None if fld_raw is None else _json_vec(fld_raw, ctx, "field")
     units = _key(obj, "units", ctx)
     if not isinstance(units, str) or not units:
-        raise WireError(f"{ctx}: units must be a non-empty string, got {_json_type(units)}")
+        raise WireError(
+            f"{ctx}: units must be a non-empty string, got {_json_type(units)}",
+            reason=WireReason.BAD_VALUE,
+        )
     level = obj.get("level_assumed", True)
     if not isinstance(level, bool):
-        raise WireError(f"{ctx}: level_assumed must be true or false, got {_json_type(level)}")
+        raise WireError(
+            f"{ctx}: level_assumed must be true or false, got {_json_type(level)}",
+            reason=WireReason.BAD_VALUE,
+        )
     return HeadingOutput(
         t_s=t, seq=seq, heading_deg=heading, true_heading_deg=true_heading,
         uncertainty_deg=unc, state=state, field=fld, units=units, level_assumed=level,
@@ -864,7 +983,8 @@ def _form(data: bytes, encoding: Any, ctx: str) -> str:
         return "json"
     raise WireError(
         f"{ctx}: cannot tell the form of a {len(data)}-byte payload (encoding "
-        f"{_short(encoding)}): it is neither a binary frame (magic {MAGIC!r}) nor a JSON object"
+        f"{_short(encoding)}): it is neither a binary frame (magic {MAGIC!r}) nor a JSON object",
+        reason=WireReason.BAD_FORMAT,
     )
 
 
@@ -915,13 +1035,19 @@ def encode_payload(obj: Any, encoding: str = "json") -> tuple[bytes, str]:
     """
     cls = type(obj)
     if cls not in _JSON_ENCODERS:
-        raise WireError(f"encode_payload: cannot encode {cls.__name__}")
+        raise WireError(
+            f"encode_payload: cannot encode {cls.__name__}",
+            reason=WireReason.CANNOT_ENCODE,
+        )
     if encoding == "json":
         return _JSON_ENCODERS[cls](obj), ENCODING_JSON
     if encoding == "binary":
         kind, enc = _BINARY_ENCODERS[cls]
         return enc(obj), binary_encoding(kind)
-    raise WireError(f"encode_payload: encoding must be 'json' or 'binary', got {_short(encoding)}")
+    raise WireError(
+        f"encode_payload: encoding must be 'json' or 'binary', got {_short(encoding)}",
+        reason=WireReason.BAD_VALUE,
+    )
 
 
 # ---------------------------------------------------------------------------
@@ -931,7 +1057,10 @@ def encode_payload(obj: Any, encoding: str = "json") -> tuple[bytes, str]:
 def _json_ready(value: Any, path: str, depth: int = 0) -> Any:
     """Plain JSON values: non-finite floats -> None, enums -> value, numpy -> Python."""
     if depth > 64:
-        raise WireError(f"cannot write JSON: {path} is nested too deeply")
+        raise WireError(
+            f"cannot write JSON: {path} is nested too deeply",
+            reason=WireReason.CANNOT_ENCODE,
+        )
     if value is None or isinstance(value, bool):
         return value
     if isinstance(value, str):
@@ -949,7 +1078,10 @@ def _json_ready(value: Any, path: str, depth: int = 0) -> Any:
             if isinstance(k, enum.Enum):
                 k = k.value
             if isinstance(k, bool) or not isinstance(k, (str, int)):
-                raise WireError(f"cannot write JSON: key {_short(k)} of {path} is not a string")
+                raise WireError(
+                    f"cannot write JSON: key {_short(k)} of {path} is not a string",
+                    reason=WireReason.CANNOT_ENCODE,
+                )
             out[str(k) if not isinstance(k, str) else str.__str__(k)] = _json_ready(
                 v, f"{path}.{k}", depth + 1
             )
@@ -959,7 +1091,10 @@ def _json_ready(value: Any, path: str, depth: int = 0) -> Any:
     tolist = getattr(value, "tolist", None)  # numpy arrays and scalars (incl. numpy bool)
     if callable(tolist):
         return _json_ready(tolist(), path, depth + 1)
-    raise WireError(f"cannot write JSON: {path} is a {type(value).__name__}")
+    raise WireError(
+        f"cannot write JSON: {path} is a {type(value).__name__}",
+        reason=WireReason.CANNOT_ENCODE,
+    )
 
 
 def calibration_to_json(cal: Calibration, indent: int | None = None) -> bytes:
@@ -980,13 +1115,16 @@ def calibration_from_json(data: bytes | str) -> Calibration:
     except (ValueError, TypeError, ArithmeticError, KeyError, AttributeError) as exc:
         # CalibrationError and InvalidSample are ValueErrors; the others guard against
         # from_record tripping over a value of an unexpected type.
-        raise WireError(f"{ctx}: {exc}") from exc
+        raise WireError(f"{ctx}: {exc}", reason=WireReason.BAD_VALUE) from exc
 
 
 def status_to_json(status: dict) -> bytes:
     """A status dict (state, counters, rates) as UTF-8 JSON; non-finite numbers -> null."""
     if not isinstance(status, dict):
-        raise WireError(f"status_to_json: expected dict, got {type(status).__name__}")
+        raise WireError(
+            f"status_to_json: expected dict, got {type(status).__name__}",
+            reason=WireReason.CANNOT_ENCODE,
+        )
     return _dumps(_json_ready(status, "status"))
 
 
