@@ -46,6 +46,7 @@ def clean_tumble() -> sim.Recording:
 
 
 # ------------------------------------------------------------------ the suite
+@pytest.mark.slow
 def test_quick_suite_runs_and_prints_every_table(capsys: pytest.CaptureFixture[str]) -> None:
     assert accuracy.main(["--quick"]) == 0
     out = capsys.readouterr().out

@@ -7,6 +7,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from magsphere import sim
 
@@ -44,6 +45,7 @@ def _peak_rss_kb(cmd: str, path, tmp_path) -> int:
     return int(rss)
 
 
+@pytest.mark.slow
 def test_fit_and_replay_memory_is_flat(tmp_path):
     rng = np.random.default_rng(0)
     small, big = tmp_path / "small.csv", tmp_path / "big.csv"

@@ -151,6 +151,7 @@ def test_per_sample_and_vectorised_paths_agree(forgetting):
     assert np.max(np.abs(ca.offset - cb.offset)) <= 1e-9 * np.max(np.abs(ca.offset))
 
 
+@pytest.mark.slow
 def test_ten_million_samples_no_blow_up():
     """Raw counts in the thousands, 10^7 samples with forgetting: stays finite and right."""
     rng = np.random.default_rng(3)
@@ -310,6 +311,7 @@ def test_full_yaw_with_limited_tilt_uses_the_plane_model():
 
 
 # ---------------------------------------------------------------- robustness
+@pytest.mark.slow
 def test_windup_hour_of_level_driving_after_full_calibration():
     rng = np.random.default_rng(21)
     dist = sim.Distortion.random(rng, F_UT)

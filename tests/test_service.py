@@ -465,11 +465,21 @@ class ListSink:
         pass
 
 
-def _order_service(window: float = 0.01) -> tuple[Service, ListSink]:
+def _order_service(window: float = 0.01, clock=time.monotonic) -> tuple[Service, ListSink]:
     sink = ListSink()
     cfg = ServiceConfig(service=ServiceSection(vehicle="o", state_dir="", field_strength=F,
                                                reorder_window_s=window))
-    return Service(cfg, sinks=[sink]), sink
+    return Service(cfg, sinks=[sink], clock=clock), sink
+
+
+class FakeClock:
+    """A monotonic clock (s) that moves only when told to."""
+
+    def __init__(self, t: float = 1000.0) -> None:
+        self.t = t
+
+    def __call__(self) -> float:
+        return self.t
 
 
 def _frames(drive: simulate.Drive, accel_offset_s: float = 0.0):
@@ -526,14 +536,17 @@ def test_raw_samples_do_not_wait_for_a_stream_with_other_timestamps() -> None:
     """Accelerometer samples 5 ms before or after the raw ones: once its period is
     known, no raw sample waits for the stream."""
     drive = simulate.make_drive("level", 300, 8)
-    for offset in (-0.005, 0.005):
+    # 5 ms before: the first raw sample waits (the period is not known yet) and the
+    # next accelerometer sample lets it through; 5 ms after: none ever waits
+    for offset, held in ((-0.005, 1), (0.005, 0)):
         svc, sink = _order_service()
         for fa, fm in _frames(drive, offset):
             svc.process(fa)
             svc.process(fm)
-        assert svc.status()["mag_held"] <= 1, offset  # before the period is known
-        assert svc.status()["mag_hold_timeouts"] == 0, offset
-        assert len(sink.outs) == len(drive.rec)
+        st = svc.status()
+        assert (st["mag_held"], st["mag_hold_timeouts"], st["mag_waiting"]) == (held, 0, 0), offset
+        assert [o.seq for o in sink.outs] == list(range(len(drive.rec)))
+        assert not any(o.level_assumed for o in sink.outs[1:])
 
 
 def test_status_reports_the_in_service_latency(monkeypatch) -> None:
@@ -542,28 +555,34 @@ def test_status_reports_the_in_service_latency(monkeypatch) -> None:
     import magsphere.service as service_mod
 
     drive = simulate.make_drive("level", 200, 8)
+    clock = FakeClock()  # stands still while a frame is processed: latency = its age
 
     def feed(svc, age_ms) -> None:
         for i in range(len(drive.rec)):
             m, a, _ = simulate.samples_at(drive, i)
-            svc.process(Frame("accel", "o", a, None, time.monotonic_ns()))
-            svc.process(Frame("mag", "o", m, None, time.monotonic_ns() - age_ms(i) * 1_000_000))
+            now_ns = svc.clock_ns()
+            svc.process(Frame("accel", "o", a, None, now_ns))
+            svc.process(Frame("mag", "o", m, None, now_ns - age_ms(i) * 1_000_000))
+            clock.t += 0.02
 
-    svc, sink = _order_service(window=0.0)
+    svc, sink = _order_service(window=0.0, clock=clock)
     st0 = svc.status()
     assert st0["latency_p99_ms"] is None and st0["latency_samples"] == 0  # nothing answered yet
-    feed(svc, lambda i: 3)  # arrived 3 ms ago
+    feed(svc, lambda i: 3 + i % 5)  # arrived 3 to 7 ms ago
     st = svc.status()
     assert len(sink.outs) == 200
-    assert 3.0 <= st["latency_p50_ms"] <= st["latency_p99_ms"] <= st["latency_max_ms"] < 1000
     assert st["latency_samples"] == 200
+    ages = [3 + i % 5 for i in range(200)]
+    assert st["latency_p50_ms"] == pytest.approx(float(np.percentile(ages, 50)), abs=1e-3)
+    assert st["latency_p99_ms"] == pytest.approx(float(np.percentile(ages, 99)), abs=1e-3)
+    assert st["latency_max_ms"] == pytest.approx(7.0, abs=1e-3)
     # only the last LATENCY_WINDOW headings count: the 150 old ones (500 ms) drop out
     monkeypatch.setattr(service_mod, "LATENCY_WINDOW", 50)
-    svc, sink = _order_service(window=0.0)
+    svc, sink = _order_service(window=0.0, clock=clock)
     feed(svc, lambda i: 500 if i < 150 else 3)
     st = svc.status()
     assert st["latency_samples"] == 50
-    assert 3.0 <= st["latency_max_ms"] < 400
+    assert st["latency_max_ms"] == pytest.approx(3.0, abs=1e-3)
 
 
 @pytest.mark.parametrize("value", [0.0, 0.5, float("nan")])
@@ -574,17 +593,26 @@ def test_impossible_gil_switch_interval_is_refused(value) -> None:
 
 def test_held_raw_samples_are_used_when_the_wait_runs_out() -> None:
     drive = simulate.make_drive("level", 50, 8)
-    svc, sink = _order_service()
+    clock = FakeClock()
+    svc, sink = _order_service(window=0.01, clock=clock)
     pairs = list(_frames(drive))
     for fa, fm in pairs[:10]:
         svc.process(fa)
         svc.process(fm)
-    for _, fm in pairs[10:15]:  # the accelerometer stream stops
+    for k, (_, fm) in enumerate(pairs[10:15]):  # the accelerometer stream stops
+        clock.t = 1000.0 + 0.001 * k  # each waits reorder_window_s from its arrival
         svc.process(fm)
     assert len(sink.outs) == 10 and svc.status()["mag_waiting"] == 5
-    svc.release_due(time.monotonic() + 1.0)
+    svc.release_due(1000.0 + 0.0099)  # no wait is over yet
+    assert len(sink.outs) == 10
+    svc.release_due(1000.0 + 0.0121)  # those of the first three are
+    assert [o.seq for o in sink.outs] == list(range(13))
+    clock.t = 1000.0 + 0.015
+    svc.release_due()  # the service's clock says when
     assert [o.seq for o in sink.outs] == list(range(15))
-    assert svc.status()["mag_hold_timeouts"] == 5 and svc.status()["mag_waiting"] == 0
+    st = svc.status("o")
+    assert (st["mag_held"], st["mag_hold_timeouts"], st["mag_waiting"]) == (5, 5, 0)
+    assert st["vehicle"]["counters"]["mag_hold_timeouts"] == 5
     # without waiting (reorder_window_s = 0) the sample is used at once
     svc0, sink0 = _order_service(window=0.0)
     svc0.process(pairs[0][1])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -18,7 +19,13 @@ from scipy.spatial.transform import Rotation
 from magsphere import sim
 from magsphere.persistence import load_calibration, save_calibration
 from magsphere.service_config import ChecksSection
-from magsphere.vehicle import PERSIST_RETRY_S, VehiclePipeline, VehicleSettings
+from magsphere.vehicle import (
+    FAULTS,
+    PERSIST_RETRY_S,
+    VehicleCounters,
+    VehiclePipeline,
+    VehicleSettings,
+)
 
 F = 50.0
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -201,3 +208,59 @@ def test_gyro_fusion_rejects_a_magnetic_transient(tmp_path):
     assert p.filter.rejected > 0
     assert np.max(np.abs(err[burst])) < 10.0
     assert p.status()["gyro_filter"]["rejected_transients"] == p.filter.rejected
+
+
+def test_every_counter_of_the_vehicle_is_in_its_status(tmp_path):
+    """VehicleCounters is the one record of a vehicle's counters: the status carries
+    each of its fields (faults under "faults", the others under "counters") with
+    the value the pipeline counted, and nothing else."""
+    rng = np.random.default_rng(8)
+    rec = sim.tumble(400, rng, distortion=sim.Distortion.random(rng, F))
+    p = VehiclePipeline(_settings(tmp_path, state_dir=None))
+    for i in range(len(rec)):
+        t = float(rec.t_s[i])
+        for _ in p.take_accel(AccelSample(t, i, rec.accel[i]), arrived_s=t):
+            pass
+        p.take_mag(MagSample(t, i, rec.raw[i]), arrived_s=t)
+    p.on_mag(MagSample(float(rec.t_s[-1]), len(rec) - 1, rec.raw[-1]))  # a duplicate
+    p.on_accel(AccelSample(1e3, 0, (0.0, 0.0, 0.0)))  # a dead accelerometer
+    # a raw sample newer than the accelerometer stream waits for it
+    p.take_mag(MagSample(1e3 + 1.0, 9999, rec.raw[0]), arrived_s=float(rec.t_s[-1]))
+    snap = p.snapshot()
+    st = p.status()
+    fields = {f.name for f in dataclasses.fields(VehicleCounters)}
+    assert set(st["counters"]) | set(st["faults"]) == fields
+    assert not set(st["counters"]) & set(st["faults"])
+    assert set(st["faults"]) == set(FAULTS)
+    assert {**st["counters"], **st["faults"]} == dataclasses.asdict(snap)
+    assert snap.mag_in == len(rec) + 1 and snap.headings_out == len(rec)
+    assert snap.accel_in == len(rec) + 1 and snap.mag_duplicate == 1 and snap.accel_zero == 1
+    assert snap.mag_held == 1 and st["mag_waiting"] == 1
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        snap.mag_in = 0  # a snapshot, not the live counters
+
+
+def test_the_estimator_status_goes_into_the_vehicle_status_whole(tmp_path):
+    """Every number of the estimator's status, nested records included (a counters
+    record the estimator adds shows up without a change here)."""
+
+    @dataclasses.dataclass(frozen=True)
+    class Inner:
+        folds: int
+        fit_ms: float
+
+    p = VehiclePipeline(_settings(tmp_path, state_dir=None))
+    real = p.estimator.status
+    extended = dataclasses.make_dataclass(
+        "Extended", [("counters", Inner)], bases=(type(real),), frozen=True)
+    status = extended(**{f.name: getattr(real, f.name) for f in dataclasses.fields(real)},
+                      counters=Inner(folds=3, fit_ms=1.5))
+
+    real_est = p.estimator
+    fake = type("FakeEstimator", (), {"status": status, "calibration": None,
+                                      "state": real_est.state})()
+    p.estimator = fake
+    got = p.status()["estimator"]
+    assert got["counters"] == {"folds": 3, "fit_ms": 1.5}
+    assert got["samples_received"] == real.samples_received
+    assert "state" not in got and "message" not in got  # enums and text are reported by name

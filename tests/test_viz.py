@@ -342,6 +342,7 @@ def _png_stats(path: pathlib.Path) -> tuple[float, int]:
     return non_white, distinct
 
 
+@pytest.mark.slow
 def test_fit_plot_and_report_dir(sim, tmp_path, capsys):
     png, rdir, cal_json = tmp_path / "report.png", tmp_path / "rep", tmp_path / "cal.json"
     code = main(["fit", str(sim["log"]), "--field-strength", "50", "--output", str(cal_json),

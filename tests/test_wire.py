@@ -66,6 +66,8 @@ from magsphere.transport.wire import (
     status_to_json,
 )
 
+import magsphere
+
 MAG = MagSample(12.34, 17, (231.5, -18.25, 402.0), sensor_id=3)
 ACCEL = AccelSample(12.3, 16, (0.12, -0.05, -9.81))
 GYRO = GyroSample(12.31, 5, (0.001, -0.02, 0.3), sensor_id=65535)
@@ -171,6 +173,68 @@ def test_wire_imports_only_stdlib_numpy_orjson_and_online():
 
 def test_wire_error_is_value_error():
     assert issubclass(WireError, ValueError)
+
+
+# the application (magsphere/) and the transports (magsphere.transport), wherever installed
+_SOURCES = sorted({*pathlib.Path(magsphere.__file__).parent.glob("*.py"),
+                   *pathlib.Path(wire.__file__).parent.glob("*.py")})
+#: Error types whose raise must say why (a reason code), where they are raised.
+_CODED_ERRORS = {"WireError", "DbcError"}
+
+
+def test_every_wire_and_dbc_error_is_raised_with_its_reason_code():
+    """A reason is set where the fault is found: every ``raise WireError(...)`` and
+    ``raise DbcError(...)`` in the application and the transports passes reason=."""
+    missing, seen = [], 0
+    for path in _SOURCES:
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Raise) and isinstance(node.exc, ast.Call):
+                name = getattr(node.exc.func, "id", getattr(node.exc.func, "attr", None))
+                if name in _CODED_ERRORS:
+                    seen += 1
+                    if not any(k.arg == "reason" for k in node.exc.keywords):
+                        missing.append(f"{path.name}:{node.lineno}")
+    assert seen > 60  # the scan found the raises (wire.py alone has more)
+    assert not missing, missing
+
+
+def test_no_decision_reads_an_error_message():
+    """Counting and branching use reason codes, never the text of an exception."""
+    import re
+
+    pattern = re.compile(r"in str\(|str\((exc|err|e)\)\.(startswith|split|find)|"
+                         r"\.split\(\":\"\)\[0\]")
+    hits = [f"{p.name}:{i}" for p in _SOURCES
+            for i, line in enumerate(p.read_text().splitlines(), 1) if pattern.search(line)]
+    assert not hits, hits
+
+
+@pytest.mark.parametrize(("payload", "encoding", "reason"), [
+    (b"MS\x01\x01" + bytes(5), None, wire.WireReason.WRONG_SIZE),
+    (b"MS\x07\x01" + bytes(26), None, wire.WireReason.BAD_VERSION),
+    (b"MS\x01\x02" + bytes(26), None, wire.WireReason.WRONG_KIND),
+    (b"XX\x01\x01" + bytes(26), "zenoh/bytes", wire.WireReason.BAD_FORMAT),
+    (b"\x00 neither", None, wire.WireReason.BAD_FORMAT),
+    (b"{" + b" " * MAX_PAYLOAD + b"}", ENCODING_JSON, wire.WireReason.TOO_LARGE),
+    (b"{nope", ENCODING_JSON, wire.WireReason.BAD_JSON),
+    (b'{"t": 1, "t": 2}', ENCODING_JSON, wire.WireReason.BAD_JSON),
+    (b'{"t": 1, "seq": 1}', ENCODING_JSON, wire.WireReason.MISSING_KEY),
+    (b'{"t": 1, "seq": 1, "field": [1, 2, NaN]}', ENCODING_JSON, wire.WireReason.NOT_FINITE),
+    (b'{"t": 1e999, "seq": 1, "field": [1, 2, 3]}', ENCODING_JSON, wire.WireReason.NOT_FINITE),
+    (b'{"t": 1, "seq": "1", "field": [1, 2, 3]}', ENCODING_JSON, wire.WireReason.BAD_VALUE),
+])
+def test_a_decoding_error_carries_the_reason_found(payload, encoding, reason):
+    with pytest.raises(WireError) as info:
+        decode_payload("mag", payload, encoding)
+    assert info.value.reason is reason, str(info.value)
+
+
+def test_a_reason_is_not_read_from_the_text():
+    """A duplicated key named like another fault is still bad JSON (the text search
+    the service did before counted it as too_large)."""
+    with pytest.raises(WireError, match="too large") as info:
+        decode_payload("mag", b'{"too large": 1, "too large": 2}', ENCODING_JSON)
+    assert info.value.reason is wire.WireReason.BAD_JSON
 
 
 # ---------------------------------------------------------------------------
