@@ -378,22 +378,45 @@ class VehiclePipeline:
         """Use one raw sample; returns the heading output answering it, or None when
         a sample check refused it (counted in faults, reason in last_fault)."""
         self.counters["mag_in"] += 1
-        ck = self.checks
-        sid = s.sensor_id
+        t, f = s.t_s, s.field
+        fault = (self._check_sensor(s.sensor_id) or self._check_time(t, s.seq)
+                 or self._check_value(t, f) or self._check_norm(f))
+        if fault is not None:
+            return self._refuse(fault)
+        acc = self.aligner.accel_for(t, self.settings.pair_max_gap_s)
+        est = self.estimator
+        est.update(f, None if acc is None else acc.accel)
+        cal = est.calibration
+        if cal is not self._published and cal is not None:
+            self._published = cal
+            self._dirty = True
+        out = self._heading(s, cal, acc)
+        self.counters["headings_out"] += 1
+        return out
+
+    # The sample checks of on_mag, in order; each returns the FAULTS key refusing the
+    # sample, or None (and keeps its own watch up to date).
+    def _check_sensor(self, sid: int) -> str | None:
+        """Another sensor's sample (the first one seen is taken when none is set)."""
         if sid != self._mag_sid:
             if self._mag_sid >= 0:
-                return self._refuse("mag_wrong_sensor")
+                return "mag_wrong_sensor"
             self._mag_sid = sid
-        t = s.t_s
+        return None
+
+    def _check_time(self, t: float, seq: int) -> str | None:
+        """Duplicates and steps back in time; counts clock resets, gaps and (through
+        the sample-rate watch) rate changes, which are used."""
+        ck = self.checks
         last = self._last_mag_t
         if t <= last:
             if t < last:
                 self.counters["mag_out_of_order"] += 1
-            if t == last and s.seq == self._last_seq:
-                return self._refuse("mag_duplicate")
+            if t == last and seq == self._last_seq:
+                return "mag_duplicate"
             if last - t <= ck.clock_reset_s:
                 if t < last:
-                    return self._refuse("mag_time_backwards")
+                    return "mag_time_backwards"
             else:  # a big step back: the sensor restarted its clock; a new time base
                 self.faults["mag_clock_resets"] += 1
                 self._run_field = None
@@ -411,20 +434,30 @@ class VehiclePipeline:
                 if self._rate_n >= RATE_BLOCK:
                     self._rate_block()
         self._last_mag_t = t
-        self._last_seq = s.seq
-        f = s.field
+        self._last_seq = seq
+        return None
+
+    def _check_value(self, t: float, f: tuple[float, float, float]) -> str | None:
+        """All zero, saturated, or the same value for checks.stuck_s."""
+        ck = self.checks
         fx, fy, fz = f
         if fx == 0.0 and fy == 0.0 and fz == 0.0:
-            return self._refuse("mag_zero")
+            return "mag_zero"
         r = ck.mag_range
         if r and (abs(fx) >= r or abs(fy) >= r or abs(fz) >= r):
-            return self._refuse("mag_saturated")
+            return "mag_saturated"
         if f == self._run_field:
             if ck.stuck_s and t - self._run_t0 >= ck.stuck_s:
-                return self._refuse("mag_stuck")
+                return "mag_stuck"
         else:
             self._run_field = f
             self._run_t0 = t
+        return None
+
+    def _check_norm(self, f: tuple[float, float, float]) -> str | None:
+        """|field| over max_norm_ratio times the running reference of plausible
+        samples (learned anew after NORM_RESEED_AFTER implausible ones in a row)."""
+        fx, fy, fz = f
         n2 = fx * fx + fy * fy + fz * fz
         ref = self._norm2_ref
         if ref is None:
@@ -437,20 +470,11 @@ class VehiclePipeline:
             if self._implausible_run >= NORM_RESEED_AFTER:
                 self.faults["mag_norm_reference_resets"] += 1
                 self._norm2_ref, self._implausible_run = None, 0
-            return self._refuse("mag_implausible")
+            return "mag_implausible"
         else:
             self._norm2_ref = ref + NORM_REF_WEIGHT * (n2 - ref)
             self._implausible_run = 0
-        acc = self.aligner.accel_for(t, self.settings.pair_max_gap_s)
-        est = self.estimator
-        est.update(s.field, None if acc is None else acc.accel)
-        cal = est.calibration
-        if cal is not self._published and cal is not None:
-            self._published = cal
-            self._dirty = True
-        out = self._heading(s, cal, acc)
-        self.counters["headings_out"] += 1
-        return out
+        return None
 
     def _rate_block(self) -> None:
         """End of a block of the sample-rate watch (see RATE_BLOCK)."""
