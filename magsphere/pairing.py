@@ -167,13 +167,22 @@ class StreamAligner:
 
     Decides and keeps; never uses a sample itself. The pipeline asks
     :meth:`must_wait` for each raw sample, :meth:`hold` s it or uses it, and
-    pops what :meth:`due_on_accel` / :meth:`due_by` say is ready; before using a
-    raw sample at t it takes :meth:`imu_until` (t) into the histories (through
-    its sample checks).
+    pops (:meth:`pop_held`) as many as :meth:`accel_arrived` / :meth:`due_by`
+    say are ready; before using a raw sample at t it takes :meth:`imu_until` (t)
+    into the histories ``accel`` and ``gyro`` (through its sample checks), and
+    pairs it with ``accel.latest_not_newer(t, max_gap)``.
     """
+
+    __slots__ = ("cfg", "accel", "gyro", "counters", "stream", "_first_mag_arrival_s",
+                 "_held", "_ahead", "_window_s", "_timeout_s", "_fraction", "_max_ahead")
 
     def __init__(self, cfg: AlignmentConfig) -> None:
         self.cfg = cfg
+        # the thresholds read for every sample, as plain attributes (hot path)
+        self._window_s = cfg.reorder_window_s
+        self._timeout_s = cfg.accel_stream_timeout_s
+        self._fraction = cfg.next_sample_fraction
+        self._max_ahead = cfg.max_ahead
         self.accel = History[Any](max_age_s=cfg.history_s)
         self.gyro = History[Any](max_age_s=cfg.history_s)
         self.counters = AlignmentCounters()
@@ -199,8 +208,7 @@ class StreamAligner:
     def must_wait(self, t_s: float, arrived_s: float) -> bool:
         """Whether a raw sample at t_s (arrived at arrived_s) waits for its
         accelerometer sample."""
-        cfg = self.cfg
-        if cfg.reorder_window_s <= 0:
+        if self._window_s <= 0:
             return False
         if self._held:
             return True  # keep the order behind samples already held
@@ -208,16 +216,17 @@ class StreamAligner:
         if a is None:
             # None yet: during the vehicle's first accel_stream_timeout_s one may come
             # (its first sample can be overtaken too); after that, there is none
-            if not cfg.expect_accel:
+            if not self.cfg.expect_accel:
                 return False
             if self._first_mag_arrival_s is None:
                 self._first_mag_arrival_s = arrived_s
-            return arrived_s - self._first_mag_arrival_s <= cfg.accel_stream_timeout_s
-        if arrived_s - a.last_arrival_s > cfg.accel_stream_timeout_s:
+            return arrived_s - self._first_mag_arrival_s <= self._timeout_s
+        if arrived_s - a.last_arrival_s > self._timeout_s:
             return False  # the stream stopped
-        if a.period_s is None:  # one accelerometer sample so far
+        period = a.period_s
+        if period is None:  # one accelerometer sample so far
             return a.newest_t_s < t_s
-        return a.newest_t_s + cfg.next_sample_fraction * a.period_s <= t_s
+        return a.newest_t_s + self._fraction * period <= t_s
 
     def hold(self, sample: Any, now_s: float) -> bool:
         """Hold a raw sample (it waits at most until now_s + the window); True when
@@ -273,18 +282,19 @@ class StreamAligner:
         oldest one kept when max_ahead are exceeded (hand it over now), else None."""
         buf = self._ahead[kind]
         buf.append(sample)
-        if len(buf) > self.cfg.max_ahead:  # no raw stream to catch up with: bounded
+        if len(buf) > self._max_ahead:  # no raw stream to catch up with: bounded
             self.counters.imu_ahead_overflow += 1
             return buf.popleft()
         return None
 
-    def imu_until(self, t_s: float) -> Iterator[tuple[str, Any]]:
-        """(kind, sample) of the IMU samples kept aside not newer than t_s, taken out
-        in order (accelerometer first)."""
+    def imu_until(self, t_s: float, use: Callable[[str, Any], None]) -> None:
+        """Take out the IMU samples kept aside not newer than t_s, in order
+        (accelerometer first), calling use(kind, sample) for each (a callback, not
+        a generator: this runs before every raw sample)."""
         for kind in IMU_KINDS:
             buf = self._ahead[kind]
             while buf and buf[0].t_s <= t_s:
-                yield kind, buf.popleft()
+                use(kind, buf.popleft())
 
     def imu_all(self) -> Iterator[tuple[str, Any]]:
         """Every IMU sample still kept aside, taken out (at shutdown)."""
@@ -292,13 +302,3 @@ class StreamAligner:
             buf = self._ahead[kind]
             while buf:
                 yield kind, buf.popleft()
-
-    # -------------------------------------------------------------- pairing
-    def accel_for(self, t_s: float, max_gap_s: float) -> Any:
-        """The accelerometer sample to pair with a raw sample at t_s: the latest
-        not newer, at most max_gap_s older (None: level assumed)."""
-        return self.accel.latest_not_newer(t_s, max_gap_s)
-
-    def gyro_for(self, t_s: float, max_gap_s: float) -> Any:
-        """The gyro sample to propagate the heading with to t_s (None: none)."""
-        return self.gyro.latest_not_newer(t_s, max_gap_s)

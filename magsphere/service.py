@@ -222,17 +222,19 @@ class Service:
                arrived: float) -> HeadingOutput | None:
         """One decoded sample to its vehicle's pipeline; what it answers to the sinks."""
         if isinstance(s, MagSample):
-            ans = p.take_mag(s, arrived)
-            if p.aligner.waiting:
+            got = p.take_mag(s, arrived)
+            if type(got) is HeadingOutput:  # answered as it arrived (the common case)
+                self._publish(vehicle, p, got)
+                return got
+            if got is None or got.waited:  # it was held
                 self._waits(vehicle, p)
-            if ans is None:
-                return None
-            if not ans.waited:  # answered as it arrived
-                return ans.output if self._answered(vehicle, p, ans) else None
-            self._answer_all(vehicle, p, (ans,))  # the oldest held one: too many wait
+            if got is not None:  # refused now, or the oldest held one (too many wait)
+                self._answer_all(vehicle, p, (got,))
             return None
         if isinstance(s, AccelSample):
-            self._answer_all(vehicle, p, p.take_accel(s, arrived))
+            answers = p.take_accel(s, arrived)
+            if answers:  # held raw samples it let through
+                self._answer_all(vehicle, p, answers)
         elif isinstance(s, GyroSample):
             p.take_gyro(s)
         self.counters["used"] += 1
@@ -252,13 +254,15 @@ class Service:
                 self._dropped("internal_error")
                 log.exception("internal error on a held mag sample of %s", vehicle)
 
-    def _answered(self, vehicle: str, p: VehiclePipeline, ans: MagAnswer) -> bool:
-        """Count one raw sample's answer and hand its output to the sinks (True),
-        or count why it has none (False)."""
-        out = ans.output
-        if out is None:
+    def _answered(self, vehicle: str, p: VehiclePipeline, ans: MagAnswer) -> None:
+        """Hand one raw sample's output to the sinks, or count why it has none."""
+        if ans.output is None:
             self._dropped(ans.dropped or "mag_refused")
-            return False
+        else:
+            self._publish(vehicle, p, ans.output)
+
+    def _publish(self, vehicle: str, p: VehiclePipeline, out: HeadingOutput) -> None:
+        """A raw sample's output to the sinks (and the calibration, when it changed)."""
         self.counters["used"] += 1
         for sink in self.sinks:
             _safe(sink.heading, vehicle, out)
@@ -267,7 +271,6 @@ class Service:
             p.persist_if_due()
             for sink in self.sinks:
                 _safe(sink.calibration, vehicle, cal)
-        return True
 
     def release_due(self, now: float | None = None) -> None:
         """Use the held raw samples whose wait is over (all of them with now=inf)."""

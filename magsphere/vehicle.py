@@ -27,7 +27,7 @@ import logging
 import math
 import os
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
@@ -194,6 +194,9 @@ class VehiclePipeline:
         self.faults: dict[str, int] = dict.fromkeys(FAULTS, 0)
         #: Why the last refused raw sample was refused (a key of faults).
         self.last_fault: str | None = None
+        #: Why the last raw sample taken without an output has none (a drop counter:
+        #: a FAULTS key, "invalid_mag" or "internal_error").
+        self.last_drop: str = "mag_refused"
         ck = self.checks = settings.checks
         self._mag_sid = ck.sensor_id
         self._imu_sid = {"accel": ck.imu_sensor_id, "gyro": ck.imu_sensor_id}
@@ -269,25 +272,29 @@ class VehiclePipeline:
         self.counters["persisted"] += 1
 
     # ------------------------------------------------------ frames as they arrive
-    def take_mag(self, s: MagSample, arrived_s: float) -> MagAnswer | None:
+    def take_mag(self, s: MagSample, arrived_s: float) -> HeadingOutput | MagAnswer | None:
         """A raw sample as it arrived (sensor frame; arrival on the monotonic clock).
 
-        Returns its answer when it is used now; when it waits for its accelerometer
-        sample, None, or the answer of the oldest held sample if the hold is full.
+        Used now: its HeadingOutput, or a MagAnswer saying why it has none (a sample
+        check refused it). Held for its accelerometer sample: None, or the MagAnswer
+        of the oldest held sample when too many wait. (The common case returns the
+        output itself: no answer record is built per sample.)
         """
         m = self._mount
         if m is not None:
             s = MagSample(s.t_s, s.seq, tuple(m @ np.asarray(s.field)), s.sensor_id)
         al = self.aligner
         if not al.must_wait(s.t_s, arrived_s):
-            return self._answer(s, False)
+            out = self._use(s)
+            return out if out is not None else MagAnswer(s, None, self.last_drop, False)
         if al.hold(s, self._now()):
             return self._answer(al.pop_held(), True)
         return None
 
-    def take_accel(self, s: AccelSample, arrived_s: float) -> Iterator[MagAnswer]:
-        """An accelerometer sample as it arrived; yields the answers of the held raw
-        samples it lets through (those not newer than it), oldest first."""
+    def take_accel(self, s: AccelSample, arrived_s: float) -> Iterable[MagAnswer]:
+        """An accelerometer sample as it arrived; the answers of the held raw samples
+        it lets through (those not newer than it), oldest first, each computed as
+        it is taken from the iterable."""
         m = self._imu_mount
         if m is not None:
             s = AccelSample(s.t_s, s.seq, tuple(m @ np.asarray(s.accel)), s.sensor_id)
@@ -295,8 +302,8 @@ class VehiclePipeline:
         early = al.keep_ahead("accel", s)
         if early is not None:
             self.on_accel(early)
-        for _ in range(al.accel_arrived(s.t_s, arrived_s)):
-            yield self._answer(al.pop_held(), True)
+        n = al.accel_arrived(s.t_s, arrived_s)
+        return self._answer_held(n) if n else ()
 
     def take_gyro(self, s: GyroSample) -> None:
         """A gyro sample as it arrived (kept until the raw stream reaches its time)."""
@@ -307,11 +314,15 @@ class VehiclePipeline:
         if early is not None:
             self.on_gyro(early)
 
-    def release_due(self, now_s: float) -> Iterator[MagAnswer]:
+    def release_due(self, now_s: float) -> Iterable[MagAnswer]:
         """Answers of the held raw samples whose wait ran out by now_s (all of
         them with now_s = inf), oldest first."""
+        n = self.aligner.due_by(now_s)
+        return self._answer_held(n) if n else ()
+
+    def _answer_held(self, n: int) -> Iterator[MagAnswer]:
         al = self.aligner
-        for _ in range(al.due_by(now_s)):
+        for _ in range(n):
             yield self._answer(al.pop_held(), True)
 
     def hand_over_imu(self) -> None:
@@ -326,20 +337,26 @@ class VehiclePipeline:
             self.on_gyro(s)
 
     def _answer(self, s: MagSample, waited: bool) -> MagAnswer:
-        """Use one raw sample after the IMU samples not newer than it."""
+        out = self._use(s)
+        return MagAnswer(s, out, None if out is not None else self.last_drop, waited)
+
+    def _use(self, s: MagSample) -> HeadingOutput | None:
+        """Use one raw sample after the IMU samples not newer than it; None when it
+        has no output (why: last_drop)."""
         try:
-            for kind, imu in self.aligner.imu_until(s.t_s):
-                self._imu_in(kind, imu)
+            self.aligner.imu_until(s.t_s, self._imu_in)
             out = self.on_mag(s)
         except InvalidSample as exc:
             log.debug("%s: invalid mag sample: %s", self.settings.vehicle, exc)
-            return MagAnswer(s, None, "invalid_mag", waited)
+            self.last_drop = "invalid_mag"
+            return None
         except Exception:  # a bug must not stop the vehicle's service: count and go on
             log.exception("%s: internal error on a mag sample", self.settings.vehicle)
-            return MagAnswer(s, None, "internal_error", waited)
+            self.last_drop = "internal_error"
+            return None
         if out is None:  # refused by a sample check ([checks])
-            return MagAnswer(s, None, self.last_fault or "mag_refused", waited)
-        return MagAnswer(s, out, None, waited)
+            self.last_drop = self.last_fault or "mag_refused"
+        return out
 
     # ------------------------------------------------- samples in time order
     def on_accel(self, s: AccelSample) -> None:
@@ -383,7 +400,7 @@ class VehiclePipeline:
                  or self._check_value(t, f) or self._check_norm(f))
         if fault is not None:
             return self._refuse(fault)
-        acc = self.aligner.accel_for(t, self.settings.pair_max_gap_s)
+        acc = self.accel.latest_not_newer(t, self.settings.pair_max_gap_s)  # the aligner's
         est = self.estimator
         est.update(f, None if acc is None else acc.accel)
         cal = est.calibration
@@ -558,7 +575,7 @@ class VehiclePipeline:
               pitch: float) -> float:
         f = self.filter
         assert f is not None
-        g = self.aligner.gyro_for(t_s, GYRO_MAX_GAP_S)
+        g = self.gyro.latest_not_newer(t_s, GYRO_MAX_GAP_S)
         if g is not None:
             f.predict_to(t_s, yaw_rate(g.gyro, roll, pitch))
         f.update(t_s, heading, unc)

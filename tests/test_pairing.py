@@ -148,9 +148,11 @@ def test_imu_samples_ahead_of_the_raw_stream_are_kept_until_it_gets_there():
     assert al.keep_ahead("accel", _acc(0.3, 3)).seq == 0  # over max_ahead: handed over
     assert al.counters.imu_ahead_overflow == 1
     al.keep_ahead("gyro", GyroSample(0.15, 7, (0.0, 0.0, 0.1)))
-    assert [(k, s.seq) for k, s in al.imu_until(0.2)] == [("accel", 1), ("accel", 2),
-                                                          ("gyro", 7)]
-    assert list(al.imu_until(0.2)) == []
+    got: list[tuple[str, int]] = []
+    al.imu_until(0.2, lambda kind, s: got.append((kind, s.seq)))
+    assert got == [("accel", 1), ("accel", 2), ("gyro", 7)]
+    al.imu_until(0.2, lambda kind, s: got.append((kind, s.seq)))
+    assert len(got) == 3  # taken out
     assert [(k, s.seq) for k, s in al.imu_all()] == [("accel", 3)]
 
 
