@@ -14,7 +14,7 @@ from __future__ import annotations
 import bisect
 import collections
 import math
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Generic, TypeVar
 
@@ -287,18 +287,12 @@ class StreamAligner:
             return buf.popleft()
         return None
 
-    def imu_until(self, t_s: float, use: Callable[[str, Any], None]) -> None:
+    def imu_until(self, t_s: float, use: tuple[Callable[[Any], None], ...]) -> None:
         """Take out the IMU samples kept aside not newer than t_s, in order
-        (accelerometer first), calling use(kind, sample) for each (a callback, not
-        a generator: this runs before every raw sample)."""
-        for kind in IMU_KINDS:
+        (accelerometer first), calling ``use[i](sample)`` for each, i the index of
+        its kind in IMU_KINDS (callbacks, not a generator: this runs before every
+        raw sample)."""
+        for kind, fn in zip(IMU_KINDS, use, strict=True):
             buf = self._ahead[kind]
             while buf and buf[0].t_s <= t_s:
-                use(kind, buf.popleft())
-
-    def imu_all(self) -> Iterator[tuple[str, Any]]:
-        """Every IMU sample still kept aside, taken out (at shutdown)."""
-        for kind in IMU_KINDS:
-            buf = self._ahead[kind]
-            while buf:
-                yield kind, buf.popleft()
+                fn(buf.popleft())

@@ -55,6 +55,9 @@ _LATENCY_KEYS = ("latency_samples", "latency_p50_ms", "latency_p99_ms", "latency
 #: Status keys of Service.alignment (sums over the vehicles).
 _ALIGNMENT_KEYS = ("mag_held", "mag_hold_timeouts", "mag_hold_overflow", "mag_waiting")
 
+#: Frame payloads that are samples already (decoded by the CAN codec).
+_SAMPLE_TYPES = (MagSample, AccelSample, GyroSample)
+
 #: Time (s) one call of Service.periodic may spend on status messages and writes
 #: before it lets the queued frames through (at least one vehicle per call).
 PERIODIC_BUDGET_S = 0.001
@@ -180,11 +183,6 @@ class Service:
         self._announce(vehicle_id, p)
         return p
 
-    def _decode(self, f: Frame) -> Any:
-        if isinstance(f.payload, (MagSample, AccelSample, GyroSample)):
-            return f.payload
-        return wire.decode_payload(f.kind, f.payload, f.encoding)
-
     def process(self, f: Frame) -> HeadingOutput | None:
         """Handle one frame; bad frames are counted and dropped, never raised.
 
@@ -192,14 +190,16 @@ class Service:
         and for a raw sample held for its accelerometer sample (its output goes to
         the sinks when it is used, see reorder_window_s).
         """
-        try:
-            sample = self._decode(f)
+        payload = f.payload
+        try:  # CAN frames come decoded already
+            sample = payload if isinstance(payload, _SAMPLE_TYPES) else wire.decode_payload(
+                f.kind, payload, f.encoding)
         except wire.WireError as exc:
             self._dropped(f"bad_{f.kind}_frame:{exc.reason.value}")
             log.debug("bad %s frame from %s: %s", f.kind, f.vehicle, exc)
             return None
         try:
-            p = self.vehicle(f.vehicle)
+            p = self.vehicles.get(f.vehicle) or self.vehicle(f.vehicle)
             if p is None:
                 self._dropped("too_many_vehicles")
                 return None
@@ -226,8 +226,9 @@ class Service:
             if type(got) is HeadingOutput:  # answered as it arrived (the common case)
                 self._publish(vehicle, p, got)
                 return got
-            if got is None or got.waited:  # it was held
-                self._waits(vehicle, p)
+            if got is None or got.waited:  # it was held: release_due asks it from now on
+                self._holding.setdefault(vehicle, p)
+                self._release_at = min(self._release_at, p.aligner.next_deadline)
             if got is not None:  # refused now, or the oldest held one (too many wait)
                 self._answer_all(vehicle, p, (got,))
             return None
@@ -240,26 +241,18 @@ class Service:
         self.counters["used"] += 1
         return None
 
-    def _waits(self, vehicle: str, p: VehiclePipeline) -> None:
-        """A vehicle holds raw samples: release_due asks it from now on."""
-        self._holding.setdefault(vehicle, p)
-        self._release_at = min(self._release_at, p.aligner.next_deadline)
-
     def _answer_all(self, vehicle: str, p: VehiclePipeline,
                     answers: Iterable[MagAnswer]) -> None:
+        """Hand each raw sample's output to the sinks, or count why it has none."""
         for ans in answers:
             try:
-                self._answered(vehicle, p, ans)
+                if ans.output is None:
+                    self._dropped(ans.dropped or "mag_refused")
+                else:
+                    self._publish(vehicle, p, ans.output)
             except Exception:  # as in process(): count and go on
                 self._dropped("internal_error")
                 log.exception("internal error on a held mag sample of %s", vehicle)
-
-    def _answered(self, vehicle: str, p: VehiclePipeline, ans: MagAnswer) -> None:
-        """Hand one raw sample's output to the sinks, or count why it has none."""
-        if ans.output is None:
-            self._dropped(ans.dropped or "mag_refused")
-        else:
-            self._publish(vehicle, p, ans.output)
 
     def _publish(self, vehicle: str, p: VehiclePipeline, out: HeadingOutput) -> None:
         """A raw sample's output to the sinks (and the calibration, when it changed)."""

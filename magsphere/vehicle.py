@@ -150,6 +150,12 @@ class MagAnswer(NamedTuple):
     waited: bool
 
 
+#: MagAnswer from a tuple of its four fields: a NamedTuple's own constructor is
+#: Python code and costs 2.5 times as much (0.6 against 0.23 us here), once per
+#: held raw sample.
+_new_answer = tuple.__new__
+
+
 @dataclass(frozen=True)
 class VehicleSettings:
     """What a vehicle pipeline needs to know (from the service configuration)."""
@@ -185,6 +191,8 @@ class VehiclePipeline:
         self.gyro: History[GyroSample] = self.aligner.gyro
         self._mount = _rotation(settings.mount)
         self._imu_mount = _rotation(settings.imu_mount)
+        # where the aligner hands IMU samples over, per kind (pairing.IMU_KINDS)
+        self._imu_checks = (self.on_accel, self.on_gyro)
         self.filter = HeadingFilter(settings.gyro) if settings.gyro is not None else None
         self._gyro_t: float | None = None
         self.counters: dict[str, int] = {
@@ -285,8 +293,11 @@ class VehiclePipeline:
             s = MagSample(s.t_s, s.seq, tuple(m @ np.asarray(s.field)), s.sensor_id)
         al = self.aligner
         if not al.must_wait(s.t_s, arrived_s):
-            out = self._use(s)
-            return out if out is not None else MagAnswer(s, None, self.last_drop, False)
+            # used now (an exception goes to the caller, which counts it for the frame)
+            al.imu_until(s.t_s, self._imu_checks)
+            out = self.on_mag(s)
+            return out if out is not None else _new_answer(
+                MagAnswer, (s, None, self.last_fault or "mag_refused", False))
         if al.hold(s, self._now()):
             return self._answer(al.pop_held(), True)
         return None
@@ -320,31 +331,30 @@ class VehiclePipeline:
         n = self.aligner.due_by(now_s)
         return self._answer_held(n) if n else ()
 
-    def _answer_held(self, n: int) -> Iterator[MagAnswer]:
+    def _answer_held(self, n: int) -> Iterable[MagAnswer]:
+        if n == 1:  # the usual case: one held sample, no generator needed
+            return (self._answer(self.aligner.pop_held(), True),)
+        return self._answer_each_held(n)
+
+    def _answer_each_held(self, n: int) -> Iterator[MagAnswer]:
         al = self.aligner
-        for _ in range(n):
+        for _ in range(n):  # one at a time: each is published before the next is used
             yield self._answer(al.pop_held(), True)
 
     def hand_over_imu(self) -> None:
         """Use every IMU sample still kept ahead of the raw stream (at shutdown)."""
-        for kind, s in self.aligner.imu_all():
-            self._imu_in(kind, s)
-
-    def _imu_in(self, kind: str, s: Any) -> None:
-        if kind == "accel":
-            self.on_accel(s)
-        else:
-            self.on_gyro(s)
+        self.aligner.imu_until(math.inf, self._imu_checks)
 
     def _answer(self, s: MagSample, waited: bool) -> MagAnswer:
         out = self._use(s)
-        return MagAnswer(s, out, None if out is not None else self.last_drop, waited)
+        return _new_answer(MagAnswer, (s, out, None if out is not None else self.last_drop,
+                                       waited))
 
     def _use(self, s: MagSample) -> HeadingOutput | None:
-        """Use one raw sample after the IMU samples not newer than it; None when it
-        has no output (why: last_drop)."""
+        """Use one held raw sample after the IMU samples not newer than it; None when
+        it has no output (why: last_drop)."""
         try:
-            self.aligner.imu_until(s.t_s, self._imu_in)
+            self.aligner.imu_until(s.t_s, self._imu_checks)
             out = self.on_mag(s)
         except InvalidSample as exc:
             log.debug("%s: invalid mag sample: %s", self.settings.vehicle, exc)

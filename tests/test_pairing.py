@@ -149,11 +149,13 @@ def test_imu_samples_ahead_of_the_raw_stream_are_kept_until_it_gets_there():
     assert al.counters.imu_ahead_overflow == 1
     al.keep_ahead("gyro", GyroSample(0.15, 7, (0.0, 0.0, 0.1)))
     got: list[tuple[str, int]] = []
-    al.imu_until(0.2, lambda kind, s: got.append((kind, s.seq)))
+    use = (lambda s: got.append(("accel", s.seq)), lambda s: got.append(("gyro", s.seq)))
+    al.imu_until(0.2, use)
     assert got == [("accel", 1), ("accel", 2), ("gyro", 7)]
-    al.imu_until(0.2, lambda kind, s: got.append((kind, s.seq)))
+    al.imu_until(0.2, use)
     assert len(got) == 3  # taken out
-    assert [(k, s.seq) for k, s in al.imu_all()] == [("accel", 3)]
+    al.imu_until(math.inf, use)  # everything left (shutdown)
+    assert got[3:] == [("accel", 3)]
 
 
 def test_impossible_alignment_thresholds_are_refused():
