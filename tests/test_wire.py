@@ -199,7 +199,8 @@ def test_every_wire_and_dbc_error_is_raised_with_its_reason_code():
 
 
 def test_no_decision_reads_an_error_message():
-    """Counting and branching use reason codes, never the text of an exception."""
+    """Counting and branching use reason codes, never the text of an exception (in
+    the service's modules, magsphere/*.py, and the transports)."""
     import re
 
     pattern = re.compile(r"in str\(|str\((exc|err|e)\)\.(startswith|split|find)|"
