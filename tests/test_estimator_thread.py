@@ -69,8 +69,12 @@ def test_same_estimate_as_inline_and_every_sample_answered() -> None:
     _feed(inline, drive)
     threaded, sink = _service()
     t = threaded.start_estimator_thread()
-    _feed(threaded, drive)
-    assert t.wait_idle(30.0)
+    # in chunks the estimator thread catches up after: on a loaded machine it could
+    # otherwise lag behind the whole feed, and no heading would be answered in the
+    # accepted state below (seen once in a full run at load 5)
+    for start in range(0, len(drive.rec), 500):
+        _feed(threaded, drive, start, min(start + 500, len(drive.rec)))
+        assert t.wait_idle(30.0)
     a = inline.vehicles["o"].estimator
     b = threaded.vehicles["o"].estimator
     assert isinstance(b, DeferredEstimator)
