@@ -1,8 +1,16 @@
 """One vehicle's pipeline: samples in, estimator, heading out, calibration persisted.
 
-Transport-independent: it takes the typed samples of :mod:`online.types` (already
-mapped into the body frame FRD) and returns :class:`online.types.HeadingOutput`.
-The service owns one per vehicle (fleet mode: created on the first frame).
+Transport-independent: it takes the typed samples of :mod:`online.types` and
+returns :class:`online.types.HeadingOutput`. The service owns one per vehicle
+(fleet mode: created on the first frame) and routes each decoded frame to it.
+
+Two ways in. ``take_mag`` / ``take_accel`` / ``take_gyro`` take samples as they
+arrived (in the sensor's frame, with their arrival time): the pipeline maps them
+into the body frame FRD (``mount``, ``imu_mount``) and aligns the streams
+(:class:`magsphere.pairing.StreamAligner`: a raw sample waits for the
+accelerometer sample of its time), then answers each raw sample with a
+:class:`MagAnswer`. ``on_mag`` / ``on_accel`` / ``on_gyro`` take body-frame
+samples already in time order and use them at once (replays, tests, soak).
 
 Sample checks (``[checks]`` of the service config, docs/reliability.md): a raw
 sample from another sensor, stepping back in time, duplicated, all zero,
@@ -19,7 +27,11 @@ import logging
 import math
 import os
 import time
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import numpy as np
 
 from magsphere import vehicle_id
 from magsphere.online.config import EstimatorConfig
@@ -32,9 +44,10 @@ from magsphere.online.types import (
     CalibrationError,
     GyroSample,
     HeadingOutput,
+    InvalidSample,
     MagSample,
 )
-from magsphere.pairing import History
+from magsphere.pairing import AlignmentConfig, History, StreamAligner
 from magsphere.persistence import PersistError, load_calibration, save_calibration
 from magsphere.service_config import ChecksSection
 
@@ -65,6 +78,84 @@ FAULTS = ("mag_wrong_sensor", "mag_duplicate", "mag_time_backwards", "mag_zero",
           "accel_zero", "accel_clock_resets", "gyro_wrong_sensor", "gyro_clock_resets",
           "heading_withheld_field")
 
+#: Oldest gyro sample (s before a raw sample) the gyro filter propagates with.
+GYRO_MAX_GAP_S = 1.0
+
+_IDENTITY = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+
+
+@dataclass(frozen=True)
+class VehicleCounters:
+    """Every counter of one vehicle (a snapshot; ``VehiclePipeline.snapshot``).
+
+    The status message carries them all: the fields named in :data:`FAULTS` under
+    ``faults``, the others under ``counters``.
+    """
+
+    # streams
+    mag_in: int = 0           # raw samples that reached the sample checks
+    accel_in: int = 0         # accelerometer samples that reached the checks
+    gyro_in: int = 0          # gyro samples that reached the checks
+    headings_out: int = 0     # raw samples answered with a heading output
+    level_assumed: int = 0    # headings computed without an accelerometer sample
+    # persistence
+    persisted: int = 0        # calibration records written
+    persist_failures: int = 0  # writes that failed (retried after PERSIST_RETRY_S)
+    mag_out_of_order: int = 0  # raw samples older than the one before
+    # alignment (magsphere.pairing.AlignmentCounters)
+    mag_held: int = 0
+    mag_hold_timeouts: int = 0
+    mag_hold_overflow: int = 0
+    imu_ahead_overflow: int = 0
+    # sample checks: refused or flagged, by reason (FAULTS)
+    mag_wrong_sensor: int = 0
+    mag_duplicate: int = 0
+    mag_time_backwards: int = 0
+    mag_zero: int = 0
+    mag_saturated: int = 0
+    mag_stuck: int = 0
+    mag_implausible: int = 0
+    mag_clock_resets: int = 0
+    mag_gaps: int = 0
+    mag_rate_changes: int = 0
+    mag_norm_reference_resets: int = 0
+    accel_wrong_sensor: int = 0
+    accel_zero: int = 0
+    accel_clock_resets: int = 0
+    gyro_wrong_sensor: int = 0
+    gyro_clock_resets: int = 0
+    heading_withheld_field: int = 0
+
+    def faults(self) -> dict[str, int]:
+        """The sample-check counters (the status's ``faults``)."""
+        return {k: getattr(self, k) for k in FAULTS}
+
+    def streams(self) -> dict[str, int]:
+        """Every other counter (the status's ``counters``)."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
+                if f.name not in _FAULT_SET}
+
+
+_FAULT_SET = frozenset(FAULTS)
+
+
+class MagAnswer(NamedTuple):
+    """What became of one raw sample taken by the pipeline."""
+
+    sample: MagSample  # in the body frame
+    #: The heading output answering it; None when it was not answered.
+    output: HeadingOutput | None
+    #: Why not (a drop counter: a FAULTS key, "invalid_mag", "internal_error").
+    dropped: str | None
+    #: It waited for its accelerometer sample (False: answered as it arrived).
+    waited: bool
+
+
+#: MagAnswer from a tuple of its four fields: a NamedTuple's own constructor is
+#: Python code and costs 2.5 times as much (0.6 against 0.23 us here), once per
+#: held raw sample.
+_new_answer = tuple.__new__
+
 
 @dataclass(frozen=True)
 class VehicleSettings:
@@ -80,16 +171,29 @@ class VehicleSettings:
     declination_deg: float | None
     pair_max_gap_s: float
     checks: ChecksSection = ChecksSection()
+    #: Stream alignment thresholds (the reorder window, ...).
+    alignment: AlignmentConfig = AlignmentConfig()
+    #: Sensor-to-body (FRD) rotation of raw magnetometer values (``service.mount``).
+    mount: tuple[tuple[float, ...], ...] = _IDENTITY
+    #: The same for accelerometer and gyro values (``service.imu_mount``).
+    imu_mount: tuple[tuple[float, ...], ...] = _IDENTITY
 
 
 class VehiclePipeline:
-    """Estimator, stream pairing, heading (optionally gyro-fused) and persistence."""
+    """Estimator, stream alignment, sample checks, heading (optionally gyro-fused)
+    and persistence of one vehicle. ``now``: the monotonic clock (s)."""
 
-    def __init__(self, settings: VehicleSettings, now=time.monotonic) -> None:
+    def __init__(self, settings: VehicleSettings,
+                 now: Callable[[], float] = time.monotonic) -> None:
         self.settings = settings
         self._now = now
-        self.accel = History[AccelSample](max_age_s=5.0)
-        self.gyro = History[GyroSample](max_age_s=5.0)
+        self.aligner = StreamAligner(settings.alignment)
+        self.accel: History[AccelSample] = self.aligner.accel
+        self.gyro: History[GyroSample] = self.aligner.gyro
+        self._mount = _rotation(settings.mount)
+        self._imu_mount = _rotation(settings.imu_mount)
+        # where the aligner hands IMU samples over, per kind (pairing.IMU_KINDS)
+        self._imu_checks = (self.on_accel, self.on_gyro)
         self.filter = HeadingFilter(settings.gyro) if settings.gyro is not None else None
         self._gyro_t: float | None = None
         self.counters: dict[str, int] = {
@@ -99,6 +203,9 @@ class VehiclePipeline:
         self.faults: dict[str, int] = dict.fromkeys(FAULTS, 0)
         #: Why the last refused raw sample was refused (a key of faults).
         self.last_fault: str | None = None
+        #: Why the last raw sample taken without an output has none (a drop counter:
+        #: a FAULTS key, "invalid_mag" or "internal_error").
+        self.last_drop: str = "mag_refused"
         ck = self.checks = settings.checks
         self._mag_sid = ck.sensor_id
         self._imu_sid = {"accel": ck.imu_sensor_id, "gyro": ck.imu_sensor_id}
@@ -172,7 +279,96 @@ class VehiclePipeline:
         self.persist_error = None
         self.counters["persisted"] += 1
 
-    # ----------------------------------------------------------------- inputs
+    # ------------------------------------------------------ frames as they arrive
+    def take_mag(self, s: MagSample, arrived_s: float) -> HeadingOutput | MagAnswer | None:
+        """A raw sample as it arrived (sensor frame; arrival on the monotonic clock).
+
+        Used now: its HeadingOutput, or a MagAnswer saying why it has none (a sample
+        check refused it). Held for its accelerometer sample: None, or the MagAnswer
+        of the oldest held sample when too many wait. (The common case returns the
+        output itself: no answer record is built per sample.)
+        """
+        m = self._mount
+        if m is not None:
+            s = MagSample(s.t_s, s.seq, tuple(m @ np.asarray(s.field)), s.sensor_id)
+        al = self.aligner
+        if not al.must_wait(s.t_s, arrived_s):
+            # used now (an exception goes to the caller, which counts it for the frame)
+            al.imu_until(s.t_s, self._imu_checks)
+            out = self.on_mag(s)
+            return out if out is not None else _new_answer(
+                MagAnswer, (s, None, self.last_fault or "mag_refused", False))
+        if al.hold(s, self._now()):
+            return self._answer(al.pop_held(), True)
+        return None
+
+    def take_accel(self, s: AccelSample, arrived_s: float) -> Iterable[MagAnswer]:
+        """An accelerometer sample as it arrived; the answers of the held raw samples
+        it lets through (those not newer than it), oldest first, each computed as
+        it is taken from the iterable."""
+        m = self._imu_mount
+        if m is not None:
+            s = AccelSample(s.t_s, s.seq, tuple(m @ np.asarray(s.accel)), s.sensor_id)
+        al = self.aligner
+        early = al.keep_ahead("accel", s)
+        if early is not None:
+            self.on_accel(early)
+        n = al.accel_arrived(s.t_s, arrived_s)
+        return self._answer_held(n) if n else ()
+
+    def take_gyro(self, s: GyroSample) -> None:
+        """A gyro sample as it arrived (kept until the raw stream reaches its time)."""
+        m = self._imu_mount
+        if m is not None:
+            s = GyroSample(s.t_s, s.seq, tuple(m @ np.asarray(s.gyro)), s.sensor_id)
+        early = self.aligner.keep_ahead("gyro", s)
+        if early is not None:
+            self.on_gyro(early)
+
+    def release_due(self, now_s: float) -> Iterable[MagAnswer]:
+        """Answers of the held raw samples whose wait ran out by now_s (all of
+        them with now_s = inf), oldest first."""
+        n = self.aligner.due_by(now_s)
+        return self._answer_held(n) if n else ()
+
+    def _answer_held(self, n: int) -> Iterable[MagAnswer]:
+        if n == 1:  # the usual case: one held sample, no generator needed
+            return (self._answer(self.aligner.pop_held(), True),)
+        return self._answer_each_held(n)
+
+    def _answer_each_held(self, n: int) -> Iterator[MagAnswer]:
+        al = self.aligner
+        for _ in range(n):  # one at a time: each is published before the next is used
+            yield self._answer(al.pop_held(), True)
+
+    def hand_over_imu(self) -> None:
+        """Use every IMU sample still kept ahead of the raw stream (at shutdown)."""
+        self.aligner.imu_until(math.inf, self._imu_checks)
+
+    def _answer(self, s: MagSample, waited: bool) -> MagAnswer:
+        out = self._use(s)
+        return _new_answer(MagAnswer, (s, out, None if out is not None else self.last_drop,
+                                       waited))
+
+    def _use(self, s: MagSample) -> HeadingOutput | None:
+        """Use one held raw sample after the IMU samples not newer than it; None when
+        it has no output (why: last_drop)."""
+        try:
+            self.aligner.imu_until(s.t_s, self._imu_checks)
+            out = self.on_mag(s)
+        except InvalidSample as exc:
+            log.debug("%s: invalid mag sample: %s", self.settings.vehicle, exc)
+            self.last_drop = "invalid_mag"
+            return None
+        except Exception:  # a bug must not stop the vehicle's service: count and go on
+            log.exception("%s: internal error on a mag sample", self.settings.vehicle)
+            self.last_drop = "internal_error"
+            return None
+        if out is None:  # refused by a sample check ([checks])
+            self.last_drop = self.last_fault or "mag_refused"
+        return out
+
+    # ------------------------------------------------- samples in time order
     def on_accel(self, s: AccelSample) -> None:
         self.counters["accel_in"] += 1
         if self._imu_ok("accel", s.sensor_id, s.t_s, self.accel):
@@ -209,22 +405,45 @@ class VehiclePipeline:
         """Use one raw sample; returns the heading output answering it, or None when
         a sample check refused it (counted in faults, reason in last_fault)."""
         self.counters["mag_in"] += 1
-        ck = self.checks
-        sid = s.sensor_id
+        t, f = s.t_s, s.field
+        fault = (self._check_sensor(s.sensor_id) or self._check_time(t, s.seq)
+                 or self._check_value(t, f) or self._check_norm(f))
+        if fault is not None:
+            return self._refuse(fault)
+        acc = self.accel.latest_not_newer(t, self.settings.pair_max_gap_s)  # the aligner's
+        est = self.estimator
+        est.update(f, None if acc is None else acc.accel)
+        cal = est.calibration
+        if cal is not self._published and cal is not None:
+            self._published = cal
+            self._dirty = True
+        out = self._heading(s, cal, acc)
+        self.counters["headings_out"] += 1
+        return out
+
+    # The sample checks of on_mag, in order; each returns the FAULTS key refusing the
+    # sample, or None (and keeps its own watch up to date).
+    def _check_sensor(self, sid: int) -> str | None:
+        """Another sensor's sample (the first one seen is taken when none is set)."""
         if sid != self._mag_sid:
             if self._mag_sid >= 0:
-                return self._refuse("mag_wrong_sensor")
+                return "mag_wrong_sensor"
             self._mag_sid = sid
-        t = s.t_s
+        return None
+
+    def _check_time(self, t: float, seq: int) -> str | None:
+        """Duplicates and steps back in time; counts clock resets, gaps and (through
+        the sample-rate watch) rate changes, which are used."""
+        ck = self.checks
         last = self._last_mag_t
         if t <= last:
             if t < last:
                 self.counters["mag_out_of_order"] += 1
-            if t == last and s.seq == self._last_seq:
-                return self._refuse("mag_duplicate")
+            if t == last and seq == self._last_seq:
+                return "mag_duplicate"
             if last - t <= ck.clock_reset_s:
                 if t < last:
-                    return self._refuse("mag_time_backwards")
+                    return "mag_time_backwards"
             else:  # a big step back: the sensor restarted its clock; a new time base
                 self.faults["mag_clock_resets"] += 1
                 self._run_field = None
@@ -242,20 +461,30 @@ class VehiclePipeline:
                 if self._rate_n >= RATE_BLOCK:
                     self._rate_block()
         self._last_mag_t = t
-        self._last_seq = s.seq
-        f = s.field
+        self._last_seq = seq
+        return None
+
+    def _check_value(self, t: float, f: tuple[float, float, float]) -> str | None:
+        """All zero, saturated, or the same value for checks.stuck_s."""
+        ck = self.checks
         fx, fy, fz = f
         if fx == 0.0 and fy == 0.0 and fz == 0.0:
-            return self._refuse("mag_zero")
+            return "mag_zero"
         r = ck.mag_range
         if r and (abs(fx) >= r or abs(fy) >= r or abs(fz) >= r):
-            return self._refuse("mag_saturated")
+            return "mag_saturated"
         if f == self._run_field:
             if ck.stuck_s and t - self._run_t0 >= ck.stuck_s:
-                return self._refuse("mag_stuck")
+                return "mag_stuck"
         else:
             self._run_field = f
             self._run_t0 = t
+        return None
+
+    def _check_norm(self, f: tuple[float, float, float]) -> str | None:
+        """|field| over max_norm_ratio times the running reference of plausible
+        samples (learned anew after NORM_RESEED_AFTER implausible ones in a row)."""
+        fx, fy, fz = f
         n2 = fx * fx + fy * fy + fz * fz
         ref = self._norm2_ref
         if ref is None:
@@ -268,20 +497,11 @@ class VehiclePipeline:
             if self._implausible_run >= NORM_RESEED_AFTER:
                 self.faults["mag_norm_reference_resets"] += 1
                 self._norm2_ref, self._implausible_run = None, 0
-            return self._refuse("mag_implausible")
+            return "mag_implausible"
         else:
             self._norm2_ref = ref + NORM_REF_WEIGHT * (n2 - ref)
             self._implausible_run = 0
-        acc = self.accel.latest_not_newer(t, self.settings.pair_max_gap_s)
-        est = self.estimator
-        est.update(s.field, None if acc is None else acc.accel)
-        cal = est.calibration
-        if cal is not self._published and cal is not None:
-            self._published = cal
-            self._dirty = True
-        out = self._heading(s, cal, acc)
-        self.counters["headings_out"] += 1
-        return out
+        return None
 
     def _rate_block(self) -> None:
         """End of a block of the sample-rate watch (see RATE_BLOCK)."""
@@ -365,16 +585,22 @@ class VehiclePipeline:
               pitch: float) -> float:
         f = self.filter
         assert f is not None
-        g = self.gyro.latest_not_newer(t_s, 1.0)
+        g = self.gyro.latest_not_newer(t_s, GYRO_MAX_GAP_S)
         if g is not None:
             f.predict_to(t_s, yaw_rate(g.gyro, roll, pitch))
         f.update(t_s, heading, unc)
         return f.heading_deg if f.heading_deg is not None else heading
 
+    def snapshot(self) -> VehicleCounters:
+        """Every counter of the vehicle now."""
+        return VehicleCounters(**self.counters, **self.faults,
+                               **dataclasses.asdict(self.aligner.counters))
+
     def status(self) -> dict:
         """Counters and state for the status message (JSON-ready)."""
         st = self.estimator.status
         cal = self.estimator.calibration
+        snap = self.snapshot()
         d = {
             "vehicle": self.settings.vehicle,
             "state": st.state.value,
@@ -382,10 +608,11 @@ class VehiclePipeline:
             "message": st.message,
             "model": None if cal is None else cal.model.value,
             "heading_uncertainty_deg": None if cal is None else cal.heading_uncertainty_deg,
-            "estimator": {k: v for k, v in dataclasses.asdict(st).items()
-                          if isinstance(v, (int, float))},
-            "counters": dict(self.counters),
-            "faults": dict(self.faults),
+            # every number the estimator reports, nested records (its counters) too
+            "estimator": _numbers(dataclasses.asdict(st)),
+            "counters": snap.streams(),
+            "faults": snap.faults(),
+            "mag_waiting": self.aligner.waiting,
             "mag_rate_hz": self.mag_rate_hz,
             "persist_error": self.persist_error,
             "warm_start_error": self.warm_start_error,
@@ -396,6 +623,24 @@ class VehiclePipeline:
                                 "resets": self.filter.resets,
                                 "bias_rad_s": self.filter.bias_rad_s}
         return d
+
+
+def _numbers(d: dict) -> dict:
+    """The numbers of a dataclasses.asdict() dict, nested dicts kept (enums,
+    strings and None left out: they are reported by name elsewhere)."""
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out[k] = _numbers(v)
+        elif isinstance(v, (int, float)):
+            out[k] = v
+    return out
+
+
+def _rotation(m: tuple[tuple[float, ...], ...]) -> np.ndarray | None:
+    """A mount as an array; None for the identity (nothing to rotate)."""
+    a = np.array(m, dtype=float)
+    return None if np.allclose(a, np.eye(3)) else a
 
 
 def _correction(cal: Calibration) -> tuple[tuple[float, ...], tuple[float, ...]]:
