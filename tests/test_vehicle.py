@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import signal
 import time
@@ -241,26 +242,13 @@ def test_every_counter_of_the_vehicle_is_in_its_status(tmp_path):
 
 
 def test_the_estimator_status_goes_into_the_vehicle_status_whole(tmp_path):
-    """Every number of the estimator's status, nested records included (a counters
-    record the estimator adds shows up without a change here)."""
-
-    @dataclasses.dataclass(frozen=True)
-    class Inner:
-        folds: int
-        fit_ms: float
-
+    """Every number of the estimator's status, its counters record included."""
     p = VehiclePipeline(_settings(tmp_path, state_dir=None))
+    p.estimator.update_many(np.full((5, 3), 30.0))
+    p.estimator.update((math.nan, 0.0, 0.0))
     real = p.estimator.status
-    extended = dataclasses.make_dataclass(
-        "Extended", [("counters", Inner)], bases=(type(real),), frozen=True)
-    status = extended(**{f.name: getattr(real, f.name) for f in dataclasses.fields(real)},
-                      counters=Inner(folds=3, fit_ms=1.5))
-
-    real_est = p.estimator
-    fake = type("FakeEstimator", (), {"status": status, "calibration": None,
-                                      "state": real_est.state})()
-    p.estimator = fake
     got = p.status()["estimator"]
-    assert got["counters"] == {"folds": 3, "fit_ms": 1.5}
-    assert got["samples_received"] == real.samples_received
+    assert got["counters"] == dataclasses.asdict(real.counters)
+    assert got["counters"]["arrived"] == 5 and got["counters"]["non_finite"] == 1
+    assert got["samples_received"] == real.samples_received == 6
     assert "state" not in got and "message" not in got  # enums and text are reported by name
