@@ -615,7 +615,7 @@ def test_log_formats_give_the_same_samples(db, codec, tmp_path: Path) -> None:
     for suffix, recs in records.items():
         assert len(recs) == 299, suffix  # the Heading frame is not an input: skipped
         reasons = [r for _, s, r in recs if s is None]
-        assert [r.split(":")[0] for r in reasons] == [
+        assert [r.reason for r in reasons] == [
             REASON_ID_TYPE,
             REASON_DLC,
             REASON_ID_TYPE,
@@ -627,7 +627,7 @@ def test_log_formats_give_the_same_samples(db, codec, tmp_path: Path) -> None:
 
     assert [values_of(s) for _, s, _ in log_ if s] == [values_of(s) for _, s, _ in blf if s]
     assert [values_of(s) for _, s, _ in asc if s] == [values_of(s) for _, s, _ in blf if s]
-    assert [r for *_, r in log_] == [r for *_, r in blf] == [r for *_, r in asc]
+    assert [str(r) for *_, r in log_] == [str(r) for *_, r in blf] == [str(r) for *_, r in asc]
     assert rel_us(log_) == rel_us(blf)
     assert all(abs(a[0] - b[0]) < 1e-6 for a, b in zip(log_, blf, strict=True))
     # .asc: times are relative to the file start; compare the spacing only.
@@ -645,11 +645,11 @@ def test_truncated_blf_ends_with_a_record(db, codec, tmp_path: Path) -> None:
         path = tmp_path / f"cut{cut}.blf"
         path.write_bytes(data[:cut])
         recs = list(samples_from_log(path, codec))
-        t_last, sample, reason = recs[-1]
-        assert sample is None and reason.startswith(REASON_TRUNCATED_LOG + ": "), reason
-        assert path.name in reason
+        t_last, sample, error = recs[-1]
+        assert sample is None and error.reason is REASON_TRUNCATED_LOG, error
+        assert str(error).startswith(REASON_TRUNCATED_LOG + ": ") and path.name in str(error)
         assert len(recs) - 1 < 299 or cut == len(data) - 2
-        assert all(r is None or not r.startswith(REASON_TRUNCATED_LOG) for *_, r in recs[:-1])
+        assert all(r is None or r.reason is not REASON_TRUNCATED_LOG for *_, r in recs[:-1])
         if len(recs) > 1:
             assert t_last == recs[-2][0]
         # the lower level raises FrameError at the end, after the readable frames
@@ -665,7 +665,8 @@ def test_corrupt_blf_ends_with_a_record(db, codec, tmp_path: Path) -> None:
     path = tmp_path / "corrupt.blf"
     path.write_bytes(bytes(data))
     recs = list(samples_from_log(path, codec))
-    assert recs[-1][2].startswith(REASON_CORRUPT_LOG + ": ")
+    assert recs[-1][2].reason is REASON_CORRUPT_LOG
+    assert str(recs[-1][2]).startswith(REASON_CORRUPT_LOG + ": ")
 
 
 def test_cut_candump_log_line_is_a_bad_record(db, codec, tmp_path: Path) -> None:
@@ -673,10 +674,10 @@ def test_cut_candump_log_line_is_a_bad_record(db, codec, tmp_path: Path) -> None
     cut = tmp_path / "cut.log"
     cut.write_text(text[: text.rindex("#") + 5])  # last line ends two bytes into the data
     recs = list(samples_from_log(cut, codec))
-    assert recs[-1][2].startswith(REASON_DLC)
+    assert recs[-1][2].reason is REASON_DLC
     cut.write_text(text + "(17000")  # a last line cut inside the timestamp
     recs = list(samples_from_log(cut, codec))
-    assert len(recs) == 300 and recs[-1][2].startswith(REASON_CORRUPT_LOG)
+    assert len(recs) == 300 and recs[-1][2].reason is REASON_CORRUPT_LOG
 
 
 def test_read_log_rejects_unknown_format(tmp_path: Path) -> None:

@@ -956,13 +956,14 @@ def read_log(path: str | os.PathLike[str]) -> Iterator[can.Message]:
 
 def samples_from_log(
     path: str | os.PathLike[str], codec: CanCodec
-) -> Iterator[tuple[float, Sample | None, str | None]]:
-    """``(t_s, sample, None)`` per usable frame and ``(t_s, None, reason_text)`` per
-    unusable one, in file order; frames of non-input DBC messages are skipped.
+) -> Iterator[tuple[float, Sample | None, FrameError | None]]:
+    """``(t_s, sample, None)`` per usable frame and ``(t_s, None, error)`` per
+    unusable one (a :class:`FrameError`: count by its ``reason``), in file order;
+    frames of non-input DBC messages are skipped.
 
     A truncated or corrupt file does not raise: the last record is then
-    ``(t_last, None, "truncated log: ..." or "corrupt log: ...")`` with t_last
-    the timestamp of the last frame read (NaN when none was).
+    ``(t_last, None, error)`` with reason ``TRUNCATED_LOG`` or ``CORRUPT_LOG`` and
+    t_last the timestamp of the last frame read (NaN when none was).
     """
     frames = read_log(path)
     t_last = math.nan
@@ -973,13 +974,13 @@ def samples_from_log(
             return
         except FrameError as exc:
             log.warning("%s", exc)
-            yield (t_last, None, str(exc))
+            yield (t_last, None, exc)
             return
         t_last = msg.timestamp
         try:
             sample = codec.decode(msg)
         except FrameError as exc:
-            yield (msg.timestamp, None, str(exc))
+            yield (msg.timestamp, None, exc)
             continue
         if sample is not None:
             yield (msg.timestamp, sample, None)

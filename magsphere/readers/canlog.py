@@ -39,10 +39,10 @@ def read(path: str, stats: LogStats, opts: ReadOptions) -> Iterator[LogChunk]:
     reasons = stats.skipped_by_reason
     try:
         records = samples_from_log(path, codec)
-        for t, sample, why in records:
+        for t, sample, error in records:
             stats.position += 1
             if sample is None:
-                key = "can_" + (why or "frame").split(":")[0].replace(" ", "_")
+                key = "can_" + error.reason.code
                 reasons[key] = reasons.get(key, 0) + 1
                 continue
             if isinstance(sample, AccelSample):
