@@ -12,6 +12,8 @@ Subcommands:
     The calibration service (Zenoh or CAN in and out).
 ``simulate``
     A simulated vehicle publishing raw frames (Zenoh, or a CAN log file).
+``export CAL.json --format ardupilot|px4|ros|json``
+    The calibration as an autopilot's parameter file (docs/exports.md).
 
 Exit codes: 0 a calibration is in force ("accepted"); 3 the log gives no
 acceptable calibration (the record or stderr says why); 2 unreadable input,
@@ -24,6 +26,7 @@ import argparse
 import contextlib
 import csv
 import dataclasses
+import json
 import math
 import os
 import sys
@@ -116,14 +119,14 @@ def _stream_log(path: str) -> tuple[LogStats, Iterator[LogChunk]]:
     return stats, all_chunks()
 
 
-def _load_calibration(path: str) -> Calibration:
+def _load_calibration(path: str, what: str = "--calibration") -> Calibration:
     """The record of --calibration (the same reader as the service's warm start)."""
     try:
         cal = load_calibration(path)
     except CalibrationError as exc:
-        raise _UsageError(f"--calibration: {exc}") from None
+        raise _UsageError(f"{what}: {exc}") from None
     if cal is None:
-        raise _UsageError(f"--calibration: {path}: file not found")
+        raise _UsageError(f"{what}: {path}: file not found")
     return cal
 
 
@@ -398,7 +401,72 @@ def _replay_rows(args, log: LogStats, chunks: Iterator[LogChunk], est, out, view
     return EXIT_OK if est.calibration is not None else EXIT_NO_CALIBRATION
 
 
-# ----------------------------------------------------------------- not yet
+# ----------------------------------------------------------------- export
+#: --format of ``export``: (writer key, what the file is).
+EXPORT_FORMATS = {
+    "ardupilot": "ArduPilot .parm (COMPASS_OFS*, DIA*, ODI*, SCALE*)",
+    "px4": "PX4 QGroundControl .params (CAL_MAG{n}_*)",
+    "ros": "ROS 2 parameter YAML (tesla, REP 103 FLU)",
+    "json": "the validated calibration record",
+}
+
+
+def _export_text(args: argparse.Namespace, cal: Calibration, rec: dict[str, Any]) -> str:
+    """The export file's text; ExportError when the target cannot hold the record."""
+    from magsphere import __version__, export_text, exports
+
+    if args.format in ("ros", "json") and args.instance is not None:
+        raise _UsageError(f"--instance applies to ardupilot and px4 only, not {args.format}")
+    if args.format == "json":
+        return record_json(rec)
+    header = [
+        f"magsphere {__version__}: {EXPORT_FORMATS[args.format]}",
+        f"from {os.path.basename(args.file)} (created {rec.get('created') or 'unknown'}, "
+        f"model {rec.get('model', 'ellipsoid')}, convention {cal.convention})",
+        f"exported {_now_iso()}",
+    ]
+    instance = 0 if args.instance is None else args.instance
+    if args.format == "ardupilot":
+        params = exports.ardupilot(cal, instance, args.raw_units)
+        text = export_text.ardupilot_parm(params, header)
+    elif args.format == "px4":
+        params = exports.px4(cal, instance, args.raw_units)
+        header.append(f"set CAL_MAG{instance}_ID to the device id of the magnetometer "
+                      "(PX4 applies a calibration only to the device it names)")
+        text = export_text.qgc_params(params, header)
+    else:
+        ros = exports.ros(cal, args.raw_units)
+        notes = () if cal.alignment is None else (
+            "calibration.alignment rotates the corrected field into the body frame (FLU)",)
+        params = exports.ParameterSet("ros", (), notes)
+        text = export_text.ros_yaml(ros, header, notes, extra={
+            "created": str(rec.get("created") or ""), "software_version": __version__})
+    for note in params.notes:
+        _err(f"note: {note}")
+    return text
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from magsphere.exports import ExportError
+
+    cal = _load_calibration(args.file, "CAL.json")
+    with open(args.file, encoding="utf-8") as fh:  # readable: _load_calibration read it
+        rec = json.load(fh)
+    try:
+        text = _export_text(args, cal, rec)
+    except ExportError as exc:
+        raise _UsageError(f"{args.format} cannot represent {args.file}: {exc}") from None
+    if args.output is None:
+        sys.stdout.write(text)
+        return EXIT_OK
+    try:
+        write_text_atomic(args.output, text)
+    except OSError as exc:
+        raise _UsageError(f"--output: cannot write {args.output}: {exc.strerror or exc}") from None
+    _err(f"export: wrote {args.format} parameters to {args.output}")
+    return EXIT_OK
+
+
 # ----------------------------------------------------------------- parser
 def _add_estimator_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
@@ -469,6 +537,26 @@ def build_parser() -> argparse.ArgumentParser:
                              "state changes); open it with `rerun X.rrd`")
     _add_estimator_options(replay)
     replay.set_defaults(handler=_cmd_replay)
+
+    export = sub.add_parser(
+        "export", help="the calibration as an autopilot's parameter file",
+        description="Write a calibration record in a target's own terms: "
+                    + "; ".join(f"{k}: {v}" for k, v in EXPORT_FORMATS.items())
+                    + ". Conventions and formulas: docs/exports.md. Exit 2 with the reason "
+                    "when the target cannot represent the record.",
+    )
+    export.add_argument("file", metavar="CAL.json", help="calibration record (state accepted)")
+    export.add_argument("--format", required=True, choices=tuple(EXPORT_FORMATS),
+                        help="target")
+    export.add_argument("--instance", type=int, metavar="N",
+                        help="compass instance on the autopilot (default 0; ArduPilot 0..2 "
+                             "= COMPASS_OFS, OFS2, OFS3; PX4 0..3 = CAL_MAG0..3)")
+    export.add_argument("--output", "-o", metavar="FILE",
+                        help="write the file here instead of stdout")
+    export.add_argument("--raw-units", metavar="U",
+                        help="unit of the record's raw samples and offset (T, mT, uT, nT, G, "
+                             "mG) when the record does not say it in 'raw_units'")
+    export.set_defaults(handler=_cmd_export)
 
     demo.add_parser(sub)
 
