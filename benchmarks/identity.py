@@ -5,7 +5,7 @@ For every scenario of ``benchmarks.accuracy --quick`` and
 written to a CSV log and run through ``magsphere fit`` and ``magsphere replay``
 (the command line, in process), and through ``OnlineCalibrator.update_many`` at
 the accuracy checkpoints. What comes out (the record without its ``created``
-time, the replay CSV, every update_many calibration in full precision) is
+time and ``software_version``, the replay CSV, every update_many calibration in full precision) is
 written one file per scenario and seed, so two trees can be compared line by
 line: a refactoring that claims "behaviour unchanged" must leave every file
 identical to the last printed digit.
@@ -86,6 +86,7 @@ def _fingerprint(name: str, rec: sim.Recording, with_accel: bool, tmp: Path) -> 
     code, text = _cli(["fit", str(log), "--field-strength", str(F_UT)])
     record = json.loads(text)
     record.pop("created", None)
+    record.pop("software_version", None)  # the version string changes between trees
     lines += [f"fit exit {code}", json.dumps(record, sort_keys=True, indent=1)]
     replay_out = tmp / f"{name}.replay.csv"
     code, _ = _cli(["replay", str(log), "--output", str(replay_out),

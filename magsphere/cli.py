@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import csv
-import dataclasses
 import json
 import math
 import os
@@ -36,8 +35,9 @@ from typing import Any
 
 import numpy as np
 
-from magsphere import demo, run, simulate
+from magsphere import __version__, demo, run, simulate
 from magsphere.csvlog import LogChunk, LogFormatError, LogStats, iter_log
+from magsphere.extras import MissingExtra, extra_for, require
 from magsphere.online.config import ConfigError, EstimatorConfig
 from magsphere.online.estimator import Decision, OnlineCalibrator
 from magsphere.online.heading import magnetic_heading_deg_scalar
@@ -192,6 +192,7 @@ def _failure_record(
         "quality": quality,
         "units": est.units,
         "created": _now_iso(),
+        "software_version": __version__,
     }
     if field_strength is not None:
         rec["field_strength"] = float(field_strength)
@@ -222,7 +223,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
 
     cal = est.calibration
     if cal is not None:
-        record = to_record(dataclasses.replace(cal, created=_now_iso()))
+        record = to_record(cal, created=_now_iso(), software_version=__version__)
         code = EXIT_OK
     else:
         record = _failure_record(est, decision, field_strength)
@@ -413,7 +414,7 @@ EXPORT_FORMATS = {
 
 def _export_text(args: argparse.Namespace, cal: Calibration, rec: dict[str, Any]) -> str:
     """The export file's text; ExportError when the target cannot hold the record."""
-    from magsphere import __version__, export_text, exports
+    from magsphere import export_text, exports
 
     if args.format in ("ros", "json") and args.instance is not None:
         raise _UsageError(f"--instance applies to ardupilot and px4 only, not {args.format}")
@@ -497,6 +498,7 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="exit codes: 0 calibration accepted, 3 no acceptable calibration, "
                "2 unreadable input or bad arguments",
     )
+    parser.add_argument("--version", action="version", version=f"magsphere {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
     fit = sub.add_parser(
@@ -565,6 +567,25 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _require_extras(args: argparse.Namespace) -> None:
+    """Stop at once, with one line, when the command needs an extra that is missing.
+
+    ``run`` checks its transport's extra itself, once its settings are read.
+    """
+    cmd = args.command
+    if cmd == "fit" and (args.plot is not None or args.report is not None):
+        require("magsphere fit --plot/--report", "viz", ("matplotlib",))
+    elif cmd == "replay" and args.rerun_save is not None:
+        require("magsphere replay --rerun-save", "viz", ("rerun",))
+    elif cmd == "demo" and not args.offline:
+        require("magsphere demo", "zenoh")
+    elif cmd == "simulate":
+        if args.can_log:
+            require("magsphere simulate --can-log", "can")
+        else:
+            require("magsphere simulate", "zenoh")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the command line; returns the exit status (0, 2 or 3)."""
     parser = build_parser()
@@ -573,9 +594,19 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as exc:  # argparse: --help (0) or a usage error (2)
         return exc.code if isinstance(exc.code, int) else EXIT_ERROR
     try:
+        _require_extras(args)
         return args.handler(args)
     except _UsageError as exc:
         _err(f"magsphere {args.command}: {exc}")
+        return EXIT_ERROR
+    except MissingExtra as exc:
+        _err(str(exc))
+        return EXIT_ERROR
+    except ModuleNotFoundError as exc:  # an optional library a deeper import needed
+        extra = extra_for(exc.name)
+        if extra is None:
+            raise
+        _err(str(MissingExtra(f"magsphere {args.command}", extra, exc.name or "")))
         return EXIT_ERROR
     except BrokenPipeError:
         # stdout closed early (e.g. piped into head): nothing more to say

@@ -14,8 +14,9 @@ import os
 import tempfile
 from typing import Any
 
-from magsphere.online.record import from_record, to_record
+from magsphere.online.record import from_record
 from magsphere.online.types import Calibration, CalibrationError
+from magsphere.provenance import record_of
 
 
 class PersistError(OSError):
@@ -65,7 +66,7 @@ def record_json(record: dict[str, Any]) -> str:
 def save_calibration(path: str, cal: Calibration) -> None:
     """Persist an accepted calibration atomically; raises PersistError."""
     try:
-        write_text_atomic(path, record_json(to_record(cal)))
+        write_text_atomic(path, record_json(record_of(cal)))
     except OSError as exc:
         raise PersistError(exc.errno, f"cannot persist the calibration to {path}: {exc}") from exc
 

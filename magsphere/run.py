@@ -8,8 +8,8 @@ import signal
 import sys
 import threading
 
+from magsphere.extras import require
 from magsphere.online.config import ConfigError
-from magsphere.service import Service, declination_for
 from magsphere.service_config import ENCODINGS, apply_flags, load_service_config
 
 log = logging.getLogger("magsphere.run")
@@ -47,6 +47,15 @@ def main(args: argparse.Namespace) -> int:
         cfg = apply_flags(load_service_config(args.config), vehicle=args.vehicle,
                           listen=args.listen, connect=args.connect, state_dir=args.state_dir,
                           encoding=args.encoding, field_strength=args.field_strength)
+    except (ConfigError, ValueError) as exc:
+        sys.stderr.write(f"magsphere run: {exc}\n")
+        return 2
+    require("magsphere run", cfg.service.transport)  # one line naming the extra if missing
+    if cfg.viz.enabled:
+        require("magsphere run ([viz] enabled)", "viz", ("rerun",))
+    from magsphere.service import Service, declination_for  # needs the transport's extra
+
+    try:
         declination = declination_for(cfg)
     except (ConfigError, ValueError) as exc:
         sys.stderr.write(f"magsphere run: {exc}\n")

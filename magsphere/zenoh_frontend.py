@@ -6,7 +6,9 @@ import logging
 import threading
 import time
 
+from magsphere import __version__
 from magsphere.online.types import Calibration, HeadingOutput
+from magsphere.provenance import created_of
 from magsphere.service import Frame, Service
 from magsphere.service_config import ServiceConfig
 from magsphere.transport import wire
@@ -148,7 +150,8 @@ class ZenohFrontend:
                 comp.put(payload)
 
     def calibration(self, vehicle: str, cal: Calibration) -> None:
-        payload = wire.calibration_to_json(cal)
+        payload = wire.calibration_to_json(cal, created=created_of(cal),
+                                           software_version=__version__)
         with self._lock:
             self._records[vehicle] = payload
         self._pub(vehicle, "calibration", self.keys.calibration, wire.ENCODING_JSON).put(payload)

@@ -18,8 +18,15 @@ FORMAT = "magsphere.calibration/1"
 _SEED_KEYS = ("kx", "ky", "kz", "alpha_deg", "beta_deg", "gamma_deg")
 
 
-def to_record(cal: Calibration) -> dict[str, Any]:
-    """JSON-ready record of an accepted calibration."""
+def to_record(
+    cal: Calibration, *, created: str | None = None, software_version: str | None = None
+) -> dict[str, Any]:
+    """JSON-ready record of an accepted calibration.
+
+    ``created`` (ISO 8601 UTC) fills in a calibration that has none (this module
+    has no clock: the caller passes the time); ``software_version`` is added unless
+    the calibration already carries one (a stored record keeps its origin's).
+    """
     q = cal.quality
     rec: dict[str, Any] = {
         "format": FORMAT,
@@ -37,10 +44,12 @@ def to_record(cal: Calibration) -> dict[str, Any]:
             "positive_definite": bool(q.positive_definite),
         },
         "state": "accepted",
-        "created": cal.created,
+        "created": cal.created if cal.created is not None else created,
         "model": cal.model.value,
         "heading_uncertainty_deg": cal.heading_uncertainty_deg,
     }
+    if software_version is not None:
+        rec["software_version"] = software_version
     rec.update(cal.extra)
     if cal.alignment is not None:
         info = dict(cal.extra.get("alignment", {}))

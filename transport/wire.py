@@ -962,13 +962,17 @@ def _json_ready(value: Any, path: str, depth: int = 0) -> Any:
     raise WireError(f"cannot write JSON: {path} is a {type(value).__name__}")
 
 
-def calibration_to_json(cal: Calibration, indent: int | None = None) -> bytes:
+def calibration_to_json(cal: Calibration, indent: int | None = None, *,
+                        created: str | None = None,
+                        software_version: str | None = None) -> bytes:
     """The calibration record (``magsphere.calibration/1``) as UTF-8 JSON.
 
-    Non-finite numbers become null (never NaN/Infinity tokens).
+    Non-finite numbers become null (never NaN/Infinity tokens). ``created`` and
+    ``software_version`` are passed to :func:`to_record` (the caller has the clock).
     """
     _check_type(cal, Calibration, "calibration_to_json")
-    return _dumps(_json_ready(to_record(cal), "calibration"), indent=indent)
+    rec = to_record(cal, created=created, software_version=software_version)
+    return _dumps(_json_ready(rec, "calibration"), indent=indent)
 
 
 def calibration_from_json(data: bytes | str) -> Calibration:
