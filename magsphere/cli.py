@@ -215,7 +215,8 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         est.update_many(chunk.raw, chunk.accel)
         if args.plot is not None or args.report is not None:
             stride = max(1, log.rows_used // _REPORT_MAX_POINTS)
-            keep.append(LogChunk(chunk.t_s[::stride], chunk.raw[::stride], None))
+            keep.append(LogChunk(chunk.t_s[::stride], chunk.raw[::stride],
+                                 None if chunk.accel is None else chunk.accel[::stride]))
             kept += keep[-1].t_s.shape[0]
     decision = est.finish()
     _err(f"fit: {log.rows_used} samples read from {log.source} ({_skipped_text(log)}), "
@@ -241,8 +242,10 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         what = "calibration" if code == EXIT_OK else f"record (state {record['state']})"
         _err(f"fit: wrote {what} to {args.output}")
     if args.plot is not None or args.report is not None:
+        accel = (np.concatenate([c.accel for c in keep])
+                 if keep and all(c.accel is not None for c in keep) else None)
         sub = LogChunk(np.concatenate([c.t_s for c in keep]),
-                       np.concatenate([c.raw for c in keep]), None)
+                       np.concatenate([c.raw for c in keep]), accel)
         _write_fit_report(args, log.source, sub, cal, est)
     return code
 
@@ -253,7 +256,7 @@ def _write_fit_report(args: argparse.Namespace, source: str, log: LogChunk,
     from magsphere.viz.report import write_report, write_report_dir  # matplotlib only when asked
 
     reason = "" if cal is not None else est.message
-    kwargs = {"reason": reason, "candidate": est.candidate,
+    kwargs = {"reason": reason, "candidate": est.candidate, "accel": log.accel,
               "title": f"magsphere fit: {os.path.basename(source)}"}
     if args.plot is not None:
         try:

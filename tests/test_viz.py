@@ -160,13 +160,23 @@ def test_replay_rrd_points_scalars_log_blueprint(replayed):
     c = np.array([v[0] for _, v in corrected[len(corrected) // 2:]])
     mag = np.linalg.norm(c, axis=1)
     assert np.std(mag) / np.mean(mag) < 0.03
-    for path in ("plots/offset", "plots/field/raw_norm", "plots/field/corrected_norm",
+    for path in ("plots/offset/x", "plots/offset/y", "plots/offset/z",
+                 "plots/field/raw_norm", "plots/field/corrected_norm",
                  "plots/seed/gain", "plots/seed/angle_deg", "plots/quality/coverage",
                  "plots/quality/fit_error", "plots/heading/magnetic_deg"):
         assert column(ent[f"{ROOT}/{path}"], "Scalars:scalars"), path
-    offs = column(ent[f"{ROOT}/plots/offset"], "Scalars:scalars")
-    assert all(len(v) == 3 for _, v in offs)
+    # one series of one scale per offset panel, the three together the fit's centre
+    offs = [column(ent[f"{ROOT}/plots/offset/{a}"], "Scalars:scalars") for a in "xyz"]
+    assert all(len(v) == 1 for o in offs for _, v in o)
+    assert len({len(o) for o in offs}) == 1
     assert rd.blueprints()
+    # the 3-D view's colour key names every point colour it uses
+    statics = [c.to_record_batch() for c in rd.stream().to_chunks()
+               if c.is_static and c.entity_path == f"{ROOT}/key"]
+    key = next(b.column(n).to_pylist()[0][0] for b in statics for n in b.schema.names
+               if n.endswith(":text"))
+    for colour in ("grey", "green", "red", "blue", "yellow", "outlier", "corrected"):
+        assert colour in key, colour
     texts = [v[0] for _, v in column(ent[f"{ROOT}/log"], "TextLog:text")]
     assert any(t.startswith("collecting") for t in texts)
     assert any(t.startswith("accepted") for t in texts)
@@ -402,3 +412,68 @@ def test_write_report_api(tmp_path):
     assert all(pathlib.Path(f).is_file() for f in files)
     with pytest.raises(ValueError):
         write_report(np.zeros((0, 3)), None, None, tmp_path / "x.png")
+
+
+# ------------------------------------------------------------------ report pictures
+@pytest.fixture(scope="module")
+def drive_fit():
+    """A figure-8 then a level drive with an accelerometer, and its accepted fit."""
+    from magsphere.sim import concat, level_drive
+
+    rng = np.random.default_rng(3)
+    dist = Distortion.random(rng, F, scale_spread=0.2, max_angle_deg=5.0)
+    rec = concat(figure8(3000, rng, distortion=dist, noise_rel=0.005),
+                 level_drive(6000, rng, turns=10, distortion=dist, noise_rel=0.005))
+    est = OnlineCalibrator(field_strength=F)
+    est.update_many(rec.raw, rec.accel)
+    est.finish()
+    assert est.calibration is not None
+    return rec, est.calibration
+
+
+def test_report_magnitude_is_one_axis_with_the_spreads(drive_fit):
+    from magsphere.viz import report
+    from matplotlib.figure import Figure
+
+    rec, cal = drive_fit
+    fig = Figure()
+    ax = fig.add_subplot()
+    report._draw_magnitude(ax, rec.raw, cal.apply(rec.raw), rec.t_s, cal, "raw")
+    assert len(fig.axes) == 1  # no second y-axis: before and after share one scale
+    before, after = (np.asarray(line.get_ydata()) for line in ax.get_lines()[:2])
+    assert abs(np.mean(before) - 1) < 0.05 and abs(np.mean(after) - 1) < 0.01
+    assert np.std(after) < 0.2 * np.std(before)
+    labels = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert "RMS" in labels[0] and "RMS" in labels[1]
+    assert "->" in ax.get_title()  # "spread X % -> Y % RMS"
+
+
+def test_report_swing_curve_before_and_after(drive_fit):
+    from magsphere.viz import report
+
+    rec, cal = drive_fit
+    swing = report._swing(rec.raw, rec.accel, cal, None)
+    assert swing is not None and "batch reference" in swing.what and not swing.level
+    _, before = report._binned(swing.reference, swing.before)
+    _, after = report._binned(swing.reference, swing.after)
+    # hard and soft iron: the classic swing curve of several degrees, flat after
+    assert np.nanmax(np.abs(before)) > 5.0
+    assert np.nanmax(np.abs(after)) < 0.5
+    truth = report._swing(rec.raw, rec.accel, cal, rec.yaw_deg)
+    assert truth.what == "the true heading"
+    assert np.allclose(truth.reference, rec.yaw_deg)
+    assert report._swing(rec.raw, None, cal, None).level  # no accelerometer: level
+
+
+def test_report_verdict_is_the_title(drive_fit, tmp_path):
+    from magsphere.viz.report import verdict
+
+    rec, cal = drive_fit
+    v = verdict(cal)
+    assert v.startswith("ACCEPTED") and "fit error" in v and "coverage" in v
+    assert verdict(None, "coverage 6 % < 15 %") == "NOT ACCEPTED: coverage 6 % < 15 %"
+    written = write_report_dir(tmp_path / "rep", rec.raw, cal, rec.t_s, accel=rec.accel)
+    names = {os.path.basename(p) for p in written}
+    assert {"residuals.png", "swing.png", "magnitude.png"} <= names
+    index = (tmp_path / "rep" / "index.md").read_text()
+    assert f"**{v}**" in index

@@ -6,14 +6,20 @@
   ellipsoid, and a 3D view with its wireframe;
 - the corrected points in the same projections with the circle / sphere of
   radius F;
-- |m| before and after the calibration over time (or sample number), the
-  paper's Figure 3;
+- |m|/F before and after the calibration on ONE axis over time (or sample
+  number), the paper's Figure 3, with the spread of each as numbers (before:
+  |raw| over its mean, since the raw field has no F yet);
+- a histogram of the residual |corrected|/F - 1;
+- the compass-swing curve: heading deviation against heading, before and after,
+  relative to a reference heading (the truth when given, else the heading of the
+  batch reference fit of the same samples, online/batch.py);
 - the sphere coverage: the 80-cell equal-area grid of :mod:`online.coverage`
   (8 bands of equal z x 10 longitude sectors) of the raw directions about the
   offset, as a latitude/longitude image with the sample count per cell;
 - the calibration parameters as text (offset, matrix, kx..gamma, F, units,
   quality, model, heading uncertainty).
 
+The verdict (accepted or not, and the figures that decide it) is the title.
 When no calibration was accepted, the raw plots are drawn (about the candidate's
 offset when one is given, else the mid-range of the data) with the reason.
 :func:`write_report_dir` writes the same panels as separate PNGs plus an
@@ -31,16 +37,25 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+from magsphere.online.batch import fit_batch
 from magsphere.online.coverage import COARSE_BANDS, COARSE_SECTORS, N_COARSE, cell_index
-from magsphere.online.types import Calibration, Ellipsoid
+from magsphere.online.extraction import calibration_from_ellipsoid
+from magsphere.online.heading import magnetic_heading_deg
+from magsphere.online.types import Calibration, CalibrationError, Ellipsoid, FitQuality
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-__all__ = ["coverage_counts", "write_report", "write_report_dir"]
+__all__ = ["coverage_counts", "verdict", "write_report", "write_report_dir"]
 
 MAX_SCATTER = 20000  # points drawn per scatter (evenly spaced subset)
 MAX_LINE = 200000  # points per |m| line
 MIN_CELL_SAMPLES = 2  # a coverage cell counts as covered from this many samples (as the estimator)
+#: Points the batch reference fit (the swing curve's reference heading) uses.
+REFERENCE_FIT_POINTS = 20000
+#: Width of the heading bins of the swing curve (deg).
+SWING_BIN_DEG = 10.0
+#: Bins of the residual histogram.
+RESIDUAL_BINS = 80
 _PAIRS = ((0, 1, "x", "y"), (0, 2, "x", "z"), (1, 2, "y", "z"))
 _RAW_COLOUR = "0.55"
 _CORR_COLOUR = "tab:blue"
@@ -182,30 +197,162 @@ def _draw_3d(ax, pts: np.ndarray, colour: str, title: str, centre: np.ndarray | 
     ax.tick_params(labelsize=6)
 
 
+def _spread_pct(ratio: np.ndarray) -> tuple[float, float, float]:
+    """(RMS of ratio - 1, 1st and 99th percentile of ratio - 1), in %."""
+    d = 100.0 * (ratio - 1.0)
+    lo, hi = np.percentile(d, [1.0, 99.0])
+    return float(np.sqrt(np.mean(d * d))), float(lo), float(hi)
+
+
 def _draw_magnitude(ax, raw: np.ndarray, corr: np.ndarray | None, t_s: np.ndarray | None,
                     cal: Calibration | None, raw_units: str) -> None:
+    """|m|/F before and after on one axis (one scale: the spread compares at a glance)."""
     n = raw.shape[0]
     sel = _subset(n, MAX_LINE)
     x = t_s[sel] if t_s is not None else sel
-    ax.plot(x, np.linalg.norm(raw[sel], axis=1), color=_RAW_COLOUR, linewidth=0.6,
-            label=f"|m| raw ({raw_units})")
-    ax.set_xlabel("t (s)" if t_s is not None else "sample")
-    ax.set_ylabel(f"|m| raw ({raw_units})")
-    ax.grid(True, linewidth=0.3)
-    lines = ax.get_lines()
+    mag_raw = np.linalg.norm(raw, axis=1)
+    before = mag_raw / float(np.mean(mag_raw))
+    rms_b, lo_b, hi_b = _spread_pct(before)
+    ax.plot(x, before[sel], color=_RAW_COLOUR, linewidth=0.6,
+            label=f"before: |raw| / mean |raw| ({np.mean(mag_raw):.4g} {raw_units}): "
+                  f"RMS {rms_b:.2f} %, 1-99 % [{lo_b:+.2f}, {hi_b:+.2f}] %")
+    title = "|m| / F before and after calibration (one scale)"
     if corr is not None and cal is not None:
-        ax2 = ax.twinx()
-        ax2.plot(x, np.linalg.norm(corr[sel], axis=1), color=_CORR_COLOUR, linewidth=0.6,
-                 label=f"|m| corrected ({cal.units})")
-        ax2.axhline(cal.field_strength, color=_REF_COLOUR, linewidth=0.8, linestyle="--",
-                    label=f"F = {cal.field_strength:.4g} {cal.units}")
-        ax2.set_ylabel(f"|m| corrected ({cal.units})", color=_CORR_COLOUR)
-        lines = lines + ax2.get_lines()
-        title = "|m| before and after calibration"
+        after = np.linalg.norm(corr, axis=1) / cal.field_strength
+        rms_a, lo_a, hi_a = _spread_pct(after)
+        ax.plot(x, after[sel], color=_CORR_COLOUR, linewidth=0.6,
+                label=f"after: |corrected| / F (F = {cal.field_strength:.4g} {cal.units}): "
+                      f"RMS {rms_a:.2f} %, 1-99 % [{lo_a:+.2f}, {hi_a:+.2f}] %")
+        title += f": spread {rms_b:.2f} % -> {rms_a:.2f} % RMS"
     else:
-        title = "|m| raw (no calibration accepted)"
-    ax.legend(lines, [ln.get_label() for ln in lines], loc="upper right", fontsize=7)
+        title = "|raw| / mean |raw| (no calibration accepted)"
+    ax.axhline(1.0, color=_REF_COLOUR, linewidth=0.8, linestyle="--", label="1 (|m| = F)")
+    ax.set_xlabel("t (s)" if t_s is not None else "sample")
+    ax.set_ylabel("|m| / F")
+    ax.grid(True, linewidth=0.3)
+    ax.legend(loc="upper right", fontsize=8)
     ax.set_title(title, fontsize=10)
+
+
+def _draw_residuals(ax, corr: np.ndarray | None, cal: Calibration | None, reason: str) -> None:
+    ax.set_title("residual |corrected| / F - 1", fontsize=10)
+    if corr is None or cal is None:
+        _note(ax, "no calibration accepted:\n" + reason)
+        return
+    res = 100.0 * (np.linalg.norm(corr, axis=1) / cal.field_strength - 1.0)
+    lo, hi = np.percentile(res, [0.5, 99.5])
+    span = max(hi - lo, 1e-9)
+    ax.hist(res, bins=RESIDUAL_BINS, range=(lo - 0.1 * span, hi + 0.1 * span),
+            color=_CORR_COLOUR, alpha=0.8)
+    rms = float(np.sqrt(np.mean(res * res)))
+    p95 = float(np.percentile(np.abs(res), 95.0))
+    ax.axvline(0.0, color=_REF_COLOUR, linewidth=0.8, linestyle="--")
+    ax.text(0.02, 0.97, f"RMS {rms:.3f} %\nmean {np.mean(res):+.3f} %\n|r| 95 % {p95:.3f} %\n"
+            f"n = {res.shape[0]}", ha="left", va="top", fontsize=8, family="monospace",
+            transform=ax.transAxes)
+    ax.set_xlabel("residual (% of F)")
+    ax.set_ylabel("samples")
+    ax.grid(True, linewidth=0.3)
+
+
+class _Swing:
+    """Heading deviation (deg) against the reference heading, before and after."""
+
+    def __init__(self, reference: np.ndarray, before: np.ndarray, after: np.ndarray | None,
+                 what: str, level: bool) -> None:
+        self.reference, self.before, self.after = reference, before, after
+        self.what, self.level = what, level
+
+
+def _wrap180(deg: np.ndarray) -> np.ndarray:
+    return (np.asarray(deg) + 180.0) % 360.0 - 180.0
+
+
+def _swing(raw: np.ndarray, accel: np.ndarray | None, cal: Calibration | None,
+           reference_heading_deg: np.ndarray | None) -> _Swing | None:
+    """The swing data, or None when there is no reference heading to compare with."""
+    tilt = None
+    if accel is not None:
+        ok = np.all(np.isfinite(accel), axis=1) & (np.linalg.norm(accel, axis=1) > 0.0)
+        raw, accel = raw[ok], accel[ok]
+        if reference_heading_deg is not None:
+            reference_heading_deg = np.asarray(reference_heading_deg)[ok]
+        tilt = accel
+    if raw.shape[0] == 0:
+        return None
+    if reference_heading_deg is not None:
+        ref, what = np.asarray(reference_heading_deg, dtype=float), "the true heading"
+    else:
+        sel = _subset(raw.shape[0], REFERENCE_FIT_POINTS)
+        try:
+            e = fit_batch(raw[sel])
+            f = cal.field_strength if cal is not None else None
+            ref_cal = calibration_from_ellipsoid(
+                e, FitQuality(int(sel.shape[0]), 0.0, 0.0, math.inf, True), field_strength=f)
+        except (CalibrationError, ValueError, np.linalg.LinAlgError):
+            return None
+        body = ref_cal.matrix if cal is None or cal.alignment is None else (
+            cal.alignment @ ref_cal.matrix)
+        ref = np.atleast_1d(magnetic_heading_deg((raw - ref_cal.offset) @ body.T, tilt))
+        what = "the batch reference fit's heading (same samples)"
+    before = _wrap180(np.atleast_1d(magnetic_heading_deg(raw, tilt)) - ref)
+    after = None
+    if cal is not None:
+        corr = (raw - cal.offset) @ cal.body_matrix.T
+        after = _wrap180(np.atleast_1d(magnetic_heading_deg(corr, tilt)) - ref)
+    return _Swing(ref, before, after, what, tilt is None)
+
+
+def _binned(ref: np.ndarray, dev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    edges = np.arange(0.0, 360.0 + SWING_BIN_DEG, SWING_BIN_DEG)
+    idx = np.clip(np.digitize(ref, edges) - 1, 0, edges.shape[0] - 2)
+    centres = 0.5 * (edges[:-1] + edges[1:])
+    med = np.full(centres.shape, np.nan)
+    for b in range(centres.shape[0]):
+        hit = dev[idx == b]
+        if hit.size:
+            med[b] = float(np.median(hit))
+    return centres, med
+
+
+def _draw_swing(ax, swing: _Swing | None) -> None:
+    ax.set_title("compass swing: heading deviation against heading", fontsize=10)
+    if swing is None:
+        _note(ax, "no reference heading (the batch reference fit failed)")
+        return
+    sel = _subset(swing.reference.shape[0], MAX_SCATTER // 2)
+    series = [("before", swing.before, _RAW_COLOUR)]
+    if swing.after is not None:
+        series.append(("after", swing.after, _CORR_COLOUR))
+    for name, dev, colour in series:
+        ax.scatter(swing.reference[sel], dev[sel], s=1, c=colour, alpha=0.25, linewidths=0,
+                   rasterized=True)
+        centres, med = _binned(swing.reference, dev)
+        worst = float(np.nanmax(np.abs(med)))
+        rms = float(np.sqrt(np.mean(dev * dev)))
+        ax.plot(centres, med, color=colour, linewidth=1.8, marker="o", markersize=3,
+                label=f"{name}: median per {SWING_BIN_DEG:g} deg, worst {worst:.2f} deg, "
+                      f"RMS {rms:.2f} deg")
+    ax.axhline(0.0, color=_REF_COLOUR, linewidth=0.8, linestyle="--")
+    ax.set_xlim(0.0, 360.0)
+    ax.set_xticks(np.arange(0, 361, 45))
+    ax.set_xlabel("reference heading (deg)" + ("; level assumed (no accelerometer)"
+                                              if swing.level else ""))
+    ax.set_ylabel("deviation (deg)")
+    ax.text(0.01, 0.02, f"reference: {swing.what}", fontsize=7, transform=ax.transAxes)
+    ax.grid(True, linewidth=0.3)
+    ax.legend(loc="upper right", fontsize=8)
+
+
+def verdict(cal: Calibration | None, reason: str = "") -> str:
+    """One line: accepted or not, and the figures that decide it."""
+    if cal is None:
+        return "NOT ACCEPTED: " + (reason or "no calibration")
+    q = cal.quality
+    unc = cal.heading_uncertainty_deg
+    return (f"ACCEPTED: {cal.model.value} model, fit error {100 * q.fit_error:.2f} %, "
+            f"coverage {100 * q.coverage:.0f} %"
+            + ("" if unc is None else f", heading uncertainty {unc:.2f} deg (1 sigma)"))
 
 
 def _draw_coverage(ax, raw: np.ndarray, centre: np.ndarray, what: str) -> float:
@@ -308,7 +455,8 @@ def _draw_text(ax, text: str) -> None:
 class _Data:
     """What every panel needs, computed once."""
 
-    def __init__(self, raw, cal, t_s, candidate, reason, raw_units) -> None:
+    def __init__(self, raw, cal, t_s, candidate, reason, raw_units, accel=None,
+                 reference_heading_deg=None) -> None:
         arr = np.asarray(raw, dtype=float)
         if arr.ndim != 2 or arr.shape[1] != 3 or arr.shape[0] == 0:
             raise ValueError(f"raw must have shape (N, 3) with N > 0, got {arr.shape}")
@@ -322,6 +470,19 @@ class _Data:
             if t.shape[0] != arr.shape[0]:
                 raise ValueError(f"t_s has {t.shape[0]} values for {arr.shape[0]} samples")
             self.t_s = t[keep]
+        acc = None
+        if accel is not None:
+            acc = np.asarray(accel, dtype=float)
+            if acc.shape != arr.shape:
+                raise ValueError(f"accel must have shape {arr.shape}, got {acc.shape}")
+            acc = acc[keep]
+        ref = None
+        if reference_heading_deg is not None:
+            ref = np.asarray(reference_heading_deg, dtype=float).reshape(-1)
+            if ref.shape[0] != arr.shape[0]:
+                raise ValueError(f"reference_heading_deg has {ref.shape[0]} values for "
+                                 f"{arr.shape[0]} samples")
+            ref = ref[keep]
         self.cal = cal
         self.candidate = candidate
         self.reason = reason or ""
@@ -330,6 +491,7 @@ class _Data:
             candidate.ellipsoid if candidate is not None else None)
         self.corr = cal.apply(self.raw) if cal is not None else None
         self.centre, self.centre_what = _centre(self.raw, cal, candidate)
+        self.swing = _swing(self.raw, acc, cal, ref)
 
 
 def _projection_panels(fig, gs, data: _Data, row: int) -> None:
@@ -368,23 +530,31 @@ def write_report(
     title: str | None = None,
     raw_units: str = "raw",
     dpi: int = 90,
+    accel: np.ndarray | None = None,
+    reference_heading_deg: np.ndarray | None = None,
 ) -> str:
     """Write the overview PNG of a log (raw (N, 3), t_s (N,) s or None) and its calibration.
 
     ``cal`` None: no calibration was accepted; ``reason`` says why, and the raw
-    panels use ``candidate`` (the last unaccepted fit) when given. Returns the path.
+    panels use ``candidate`` (the last unaccepted fit) when given. ``accel`` (N, 3)
+    m/s^2 tilt-compensates the swing curve's headings (level assumed without);
+    ``reference_heading_deg`` (N,) is the true heading when known (simulations).
+    Returns the path.
     """
-    data = _Data(raw, cal, t_s, candidate, reason, raw_units)
-    fig = Figure(figsize=(18, 19), layout="constrained")
-    gs = fig.add_gridspec(4, 4, height_ratios=[1, 1, 0.75, 1.1])
+    data = _Data(raw, cal, t_s, candidate, reason, raw_units, accel, reference_heading_deg)
+    fig = Figure(figsize=(18, 24), layout="constrained")
+    gs = fig.add_gridspec(5, 4, height_ratios=[1, 1, 0.7, 0.8, 1.1])
     _projection_panels(fig, gs, data, 0)
     _draw_magnitude(fig.add_subplot(gs[2, :]), data.raw, data.corr, data.t_s, cal, raw_units)
-    frac = _draw_coverage(fig.add_subplot(gs[3, :2]), data.raw, data.centre, data.centre_what)
-    _draw_text(fig.add_subplot(gs[3, 2:]),
+    _draw_residuals(fig.add_subplot(gs[3, :2]), data.corr, cal, data.reason)
+    _draw_swing(fig.add_subplot(gs[3, 2:]), data.swing)
+    frac = _draw_coverage(fig.add_subplot(gs[4, :2]), data.raw, data.centre, data.centre_what)
+    _draw_text(fig.add_subplot(gs[4, 2:]),
                parameters_text(cal, reason=data.reason, samples=data.raw.shape[0],
                                coverage=frac))
-    fig.suptitle(title or ("magsphere calibration report" if cal is not None
-                           else "magsphere report: no calibration accepted"), fontsize=14)
+    head = title or "magsphere calibration report"
+    fig.suptitle(f"{head}\n{verdict(cal, data.reason)}", fontsize=14,
+                 color="black" if cal is not None else "tab:red")
     _save(fig, path_png, dpi)
     return os.fspath(path_png)
 
@@ -400,17 +570,21 @@ def write_report_dir(
     title: str | None = None,
     raw_units: str = "raw",
     dpi: int = 90,
+    accel: np.ndarray | None = None,
+    reference_heading_deg: np.ndarray | None = None,
 ) -> list[str]:
     """Write ``report.png`` (the overview), ``projections.png``, ``magnitude.png``,
-    ``coverage.png`` and ``index.md`` (parameters and links) into ``directory``.
+    ``residuals.png``, ``swing.png``, ``coverage.png`` and ``index.md`` (verdict,
+    parameters and links) into ``directory``.
 
     Returns the paths written.
     """
     out = Path(directory)
     out.mkdir(parents=True, exist_ok=True)
-    data = _Data(raw, cal, t_s, candidate, reason, raw_units)
+    data = _Data(raw, cal, t_s, candidate, reason, raw_units, accel, reference_heading_deg)
     written = [write_report(raw, cal, t_s, out / "report.png", reason=reason,
-                            candidate=candidate, title=title, raw_units=raw_units, dpi=dpi)]
+                            candidate=candidate, title=title, raw_units=raw_units, dpi=dpi,
+                            accel=accel, reference_heading_deg=reference_heading_deg)]
 
     fig = Figure(figsize=(18, 9), layout="constrained")
     _projection_panels(fig, fig.add_gridspec(2, 4), data, 0)
@@ -422,6 +596,16 @@ def write_report_dir(
     _save(fig, out / "magnitude.png", dpi)
     written.append(os.fspath(out / "magnitude.png"))
 
+    fig = Figure(figsize=(8, 4.5), layout="constrained")
+    _draw_residuals(fig.add_subplot(), data.corr, cal, data.reason)
+    _save(fig, out / "residuals.png", dpi)
+    written.append(os.fspath(out / "residuals.png"))
+
+    fig = Figure(figsize=(10, 5), layout="constrained")
+    _draw_swing(fig.add_subplot(), data.swing)
+    _save(fig, out / "swing.png", dpi)
+    written.append(os.fspath(out / "swing.png"))
+
     fig = Figure(figsize=(10, 6), layout="constrained")
     frac = _draw_coverage(fig.add_subplot(), data.raw, data.centre, data.centre_what)
     _save(fig, out / "coverage.png", dpi)
@@ -431,11 +615,14 @@ def write_report_dir(
     heading = title or ("Calibration report" if cal is not None
                         else "Report: no calibration accepted")
     md = [
-        f"# {heading}", "",
+        f"# {heading}", "", f"**{verdict(cal, data.reason)}**", "",
         "![overview](report.png)", "",
         "## Calibration", "", "```", text, "```", "",
         "## Raw and corrected points", "", "![projections](projections.png)", "",
-        "## |m| before and after", "", "![magnitude](magnitude.png)", "",
+        "## |m| / F before and after", "", "![magnitude](magnitude.png)", "",
+        "## Residuals", "", "![residuals](residuals.png)", "",
+        "## Compass swing (heading deviation against heading)", "",
+        "![swing](swing.png)", "",
         f"## Sphere coverage ({100 * frac:.0f} % of {N_COARSE} cells)", "",
         "![coverage](coverage.png)", "",
     ]

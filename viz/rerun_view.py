@@ -16,7 +16,9 @@ global one). Entities, under ``<root>`` (default ``vehicle/<recording id>``):
                               rotation from the eigenvectors of the shape; yellow
                               converging, green accepted, red rejected, grey collecting.
 ``<root>/mag/offset``         Arrows3D from the origin to the accepted offset.
-``<root>/plots/offset``       Scalars x, y, z of the fit's centre (raw units).
+``<root>/plots/offset/x``, ``/y``, ``/z``  Scalars, the fit's centre (raw units), one
+                              entity (and panel) per axis: offsets of 6194 and 250 do not
+                              share a scale.
 ``<root>/plots/seed/gain``    Scalars kx, ky, kz (raw units per field unit).
 ``<root>/plots/seed/angle_deg``  Scalars alpha, beta, gamma (deg).
 ``<root>/plots/quality/fit_error``, ``.../coverage``, ``.../heading_uncertainty_deg``
@@ -24,6 +26,11 @@ global one). Entities, under ``<root>`` (default ``vehicle/<recording id>``):
                               |m| before and after the calibration (the paper's Fig. 3).
 ``<root>/plots/heading/magnetic_deg``  magnetic heading of the corrected samples.
 ``<root>/log``                TextLog: every change of state or reason (not per sample).
+``<root>/key``                TextDocument (static): the colour key of the 3-D view.
+
+Each time-series panel holds series of one unit and scale (offset per axis;
+gains; angles; fit error; coverage; heading uncertainty; |m| raw; |m| corrected;
+heading), since a shared axis flattens the small series into a line.
 
 Timelines: ``sample`` (sequence, the caller's sample number) and ``t``
 (duration, the sample time in seconds); each timeline keeps one kind.
@@ -87,6 +94,32 @@ _WARN_REASONS = (
     Reason.NOT_POSITIVE_DEFINITE, Reason.RADIUS_NOT_POSITIVE, Reason.FIT_ERROR_TOO_HIGH,
     Reason.NOT_FINITE, Reason.FIELD_CHANGED,
 )
+
+def _hex(rgb: tuple[int, int, int]) -> str:
+    return "#{:02x}{:02x}{:02x}".format(*rgb)
+
+
+#: The 3-D view's colour key (a Rerun 3-D view has no legend of its own).
+COLOUR_KEY = f"""\
+**3-D view colours**
+
+| colour | points (`mag/raw`, `mag/corrected`) |
+|---|---|
+| grey `{_hex(_GREY)}` | raw sample used, no calibration in force yet |
+| green `{_hex(_GREEN)}` | raw sample within the gate of the calibration in force |
+| red `{_hex(_RED)}` (large) | outlier: refused by the estimator |
+| blue `{_hex(_BLUE)}` | corrected sample (field units; on the sphere of radius F) |
+
+| colour | ellipsoid `mag/fit` (the current fit) |
+|---|---|
+| grey | collecting (running estimate) |
+| yellow `{_hex(_YELLOW)}` | converging |
+| green | accepted |
+| red | rejected |
+
+Green arrow `mag/offset`: from the origin to the accepted offset (raw units).
+"""
+
 _POINT_RADIUS = rr.Radius.ui_points(2.5)
 _OUTLIER_RADIUS = rr.Radius.ui_points(4.0)
 
@@ -283,8 +316,9 @@ class EstimatorView:
         )
 
     def make_blueprint(self) -> rrb.Blueprint:
-        """3D view of ``<root>/mag`` beside time series (offset, seed model, quality,
-        |m| before/after, heading) and the text log."""
+        """3D view of ``<root>/mag`` with its colour key and the text log, beside time
+        series panels of one scale each (offset per axis, gains, angles, fit error,
+        coverage, heading uncertainty, |m| raw, |m| corrected, heading)."""
         r = self.root
         # from the start up to the time cursor, on both timelines
         history = [
@@ -302,19 +336,28 @@ class EstimatorView:
         # the time axes show the whole history (their default is a window near the cursor)
         axis = rrb.TimeAxis(view_range=rr.TimeRange(
             start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.cursor_relative()))
-        plots = rrb.Vertical(*(
-            rrb.TimeSeriesView(origin=f"{r}/plots/{sub}", name=name, axis_x=axis)
-            for sub, name in (
-                ("offset", "Offset (raw units)"),
-                ("seed", "Gains kx ky kz, angles (deg)"),
-                ("quality", "Fit error, coverage, heading uncertainty (deg)"),
-                ("field", "|m| raw and corrected"),
-                ("heading", "Magnetic heading (deg)"),
-            )
-        ))
+        def panel(sub: str, name: str) -> rrb.TimeSeriesView:
+            return rrb.TimeSeriesView(origin=f"{r}/plots/{sub}", name=name, axis_x=axis)
+
+        plots = rrb.Vertical(
+            rrb.Horizontal(*(panel(f"offset/{a}", f"Offset {a} (raw units)") for a in "xyz")),
+            rrb.Horizontal(panel("seed/gain", "Gains kx ky kz (raw per field unit)"),
+                           panel("seed/angle_deg", "Angles alpha beta gamma (deg)")),
+            rrb.Horizontal(panel("quality/fit_error", "Fit error (fraction of F)"),
+                           panel("quality/coverage", "Coverage (0-1)"),
+                           panel("quality/heading_uncertainty_deg",
+                                 "Heading uncertainty (deg)")),
+            rrb.Horizontal(panel("field/raw_norm", "|m| raw (raw units)"),
+                           panel("field/corrected_norm", "|m| corrected (field units)")),
+            panel("heading", "Magnetic heading (deg)"),
+        )
         return rrb.Blueprint(
             rrb.Horizontal(
-                rrb.Vertical(view3d, rrb.TextLogView(origin=f"{r}/log", name="Estimator log"),
+                rrb.Vertical(view3d,
+                             rrb.Horizontal(
+                                 rrb.TextDocumentView(origin=f"{r}/key", name="Colour key"),
+                                 rrb.TextLogView(origin=f"{r}/log", name="Estimator log"),
+                                 column_shares=[1, 2]),
                              row_shares=[3, 1]),
                 plots,
                 column_shares=[3, 2],
@@ -327,8 +370,12 @@ class EstimatorView:
         self.rec.log(self.root + path, entity, static=static, strict=self._strict)
 
     def _log_static(self) -> None:
+        self._log("/key", rr.TextDocument(COLOUR_KEY, media_type=rr.MediaType.MARKDOWN),
+                  static=True)
         series = {
-            "/plots/offset": (["x", "y", "z"], [_RED, _GREEN, _BLUE]),
+            "/plots/offset/x": (["offset x"], [_RED]),
+            "/plots/offset/y": (["offset y"], [_GREEN]),
+            "/plots/offset/z": (["offset z"], [_BLUE]),
             "/plots/seed/gain": (["kx", "ky", "kz"], [_RED, _GREEN, _BLUE]),
             "/plots/seed/angle_deg": (["alpha", "beta", "gamma"], [(255, 120, 0), (0, 180, 180),
                                                                    (180, 0, 220)]),
@@ -494,7 +541,8 @@ class EstimatorView:
             self._last_fit = fit_key
         # the time series get a row at every logged evaluation (lines reach the present)
         if centre is not None:
-            self._log("/plots/offset", rr.Scalars(centre))
+            for axis_name, value in zip("xyz", centre, strict=True):
+                self._log(f"/plots/offset/{axis_name}", rr.Scalars([float(value)]))
         self._log("/plots/quality/coverage", rr.Scalars([float(est.last_coverage)]))
         if shown is None:
             return
