@@ -5,7 +5,8 @@ For every scenario of ``benchmarks.accuracy --quick`` and
 written to a CSV log and run through ``magsphere fit`` and ``magsphere replay``
 (the command line, in process), and through ``OnlineCalibrator.update_many`` at
 the accuracy checkpoints. What comes out (the record without its ``created``
-time and ``software_version``, the replay CSV, every update_many calibration in full precision) is
+time and ``software_version``, the replay CSV, every update_many calibration in
+full precision) is
 written one file per scenario and seed, so two trees can be compared line by
 line: a refactoring that claims "behaviour unchanged" must leave every file
 identical to the last printed digit.

@@ -135,17 +135,17 @@ def _symmetric(mat: np.ndarray, target: str) -> np.ndarray:
             ExportRefusal.NOT_SYMMETRIC,
             f"{target} takes a symmetric matrix (diagonal + off-diagonal terms) but the "
             f"record's matrix is not symmetric (largest |M - M^T| = {asym:.3g}, "
-            f"{asym / size:.2g} of its largest term; convention {cal_conv(mat)}): "
+            f"{asym / size:.2g} of its largest term; {_matrix_shape(mat)}): "
             "fit with --convention symmetric",
         )
     return 0.5 * (mat + mat.T)
 
 
-def cal_conv(mat: np.ndarray) -> str:
+def _matrix_shape(mat: np.ndarray) -> str:
     """A short description of a non-symmetric matrix's shape (for the refusal)."""
     lower = np.allclose(np.triu(mat, 1), 0.0)
     upper = np.allclose(np.tril(mat, -1), 0.0)
-    return "triangular, as the paper's K^-1" if (lower or upper) else "general"
+    return "triangular, as the paper's K^-1" if (lower or upper) else "a general matrix"
 
 
 def _alignment_note(cal: Calibration) -> tuple[str, ...]:
