@@ -1,7 +1,9 @@
 """The export files' text: ArduPilot ``.parm``, QGroundControl ``.params``, ROS 2 YAML.
 
 Numbers are written positionally with the shortest digits that read back to the
-same double (no exponent: every loader we target parses that). The maths is in
+same double, always with a decimal point (no exponent: every loader we target
+parses that; the point keeps YAML from reading 1.0 as an integer, which a ROS 2
+double array refuses). The maths is in
 :mod:`magsphere.exports`; this module only lays the values out.
 """
 
@@ -18,8 +20,8 @@ _QGC_REAL32 = 9
 
 
 def number(value: float) -> str:
-    """Shortest positional decimal that reads back to ``value``."""
-    return np.format_float_positional(float(value), unique=True, trim="-")
+    """Shortest positional decimal that reads back to ``value`` (``1.0``, not ``1``)."""
+    return np.format_float_positional(float(value), unique=True, trim="0")
 
 
 def _comments(header: list[str], notes: tuple[str, ...]) -> list[str]:
@@ -52,10 +54,11 @@ def ros_yaml(cal: RosCalibration, header: list[str], notes: tuple[str, ...] = ()
     """ROS 2 parameter file: ``node: ros__parameters: calibration: ...``.
 
     ``/**`` (the default node) applies the parameters to whichever node loads the
-    file. Strings are written as JSON strings, which YAML reads unchanged.
+    file; ``node`` is written as given (a ROS node name needs no quoting). Strings
+    are written as JSON strings, which YAML reads unchanged.
     """
     lines = _comments(header, notes)
-    lines += [f"{json.dumps(node)}:", "  ros__parameters:", "    calibration:"]
+    lines += [f"{node}:", "  ros__parameters:", "    calibration:"]
     ind = "      "
     lines.append(f"{ind}offset: {_list(cal.offset_t)}")
     lines.append(f"{ind}matrix: {_list(cal.matrix)}")

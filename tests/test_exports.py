@@ -213,6 +213,19 @@ def test_raw_units_record_with_stated_conversion(tmp_path, capsys):
     assert _rel_err(got, cal.apply(raw) * 1e3) < REL_TOL
 
 
+def test_ros_numbers_are_doubles_even_when_whole():
+    """A ROS 2 double array refuses an integer element: 1.0 and 0.0 keep their point."""
+    from magsphere.export_text import ros_yaml
+
+    text = ros_yaml(exports.RosCalibration((0.0, 1.0, -2.0), (1.0, 0.0, 0.0) * 3, None, 5e-05),
+                    ["header"])
+    c = yaml.safe_load(text)["/**"]["ros__parameters"]["calibration"]
+    for key in ("offset", "matrix"):
+        assert all(type(v) is float for v in c[key]), (key, c[key])
+    line = next(ln for ln in text.splitlines() if "field_strength:" in ln)
+    assert type(c["field_strength"]) is float and line.endswith("0.00005")
+
+
 def test_json_is_the_record(tmp_path, capsys, fitted):
     path = _write(tmp_path, fitted, raw_units="uT")
     code, out, _ = _export(capsys, path, "--format", "json")
