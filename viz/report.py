@@ -230,7 +230,9 @@ def _draw_magnitude(ax, raw: np.ndarray, corr: np.ndarray | None, t_s: np.ndarra
     ax.set_xlabel("t (s)" if t_s is not None else "sample")
     ax.set_ylabel("|m| / F")
     ax.grid(True, linewidth=0.3)
-    ax.legend(loc="upper right", fontsize=8)
+    # below the axes: inside, it would hide the trace it describes
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=3, fontsize=8,
+              frameon=False)
     ax.set_title(title, fontsize=10)
 
 
