@@ -24,6 +24,7 @@ import time
 import tomllib
 import typing
 import uuid
+from datetime import datetime
 from pathlib import Path
 
 import can
@@ -37,6 +38,7 @@ from magsphere.transport.can_io import CanCodec, CanSettings, samples_from_log
 from magsphere.transport.zenoh_io import ZenohLink, ZenohSettings
 from testkit import child_env
 
+import magsphere
 from magsphere import cli, simulate
 from magsphere.can_frontend import CanFrontend
 from magsphere.geomag import field_at
@@ -365,6 +367,10 @@ def test_calibration_get_returns_the_record(drive_run: DriveRun) -> None:
     rec = json.loads(after[0].payload)
     assert RECORD_KEYS <= set(rec), sorted(RECORD_KEYS - set(rec))
     assert rec["format"] == "magsphere.calibration/1"
+    # the service stamps its records (they used to say "created": null)
+    created = datetime.fromisoformat(rec["created"])
+    assert created.utcoffset() is not None and created.utcoffset().total_seconds() == 0
+    assert rec["software_version"] == magsphere.__version__
     assert rec["state"] == "accepted"
     assert rec["units"] == "uT" and rec["field_strength"] == F
     assert rec["convention"] == "symmetric"
