@@ -296,3 +296,25 @@ def test_unusable_record_is_refused(tmp_path, capsys):
     path.write_text(json.dumps({"format": "magsphere.calibration/1", "state": "rejected"}))
     code, out, err = _export(capsys, str(path), "--format", "px4")
     assert code == 2 and out == "" and "rejected" in err
+
+
+def test_fit_with_input_units_exports_without_stating_them(tmp_path, capsys):
+    """fit --units records raw_units (the readers' key): export needs no --raw-units."""
+    rng = np.random.default_rng(8)
+    rec = sim.tumble(2000, rng, distortion=sim.Distortion.random(rng, 50.0))
+    log = tmp_path / "log.csv"
+    np.savetxt(log, np.column_stack([rec.t_s, rec.raw * 10.0]), delimiter=",",
+               header="t,mx,my,mz", comments="", fmt="%.17g")  # logged in mG
+    cal_path = tmp_path / "cal.json"
+    assert main(["fit", str(log), "--units", "mG", "--field-strength", "50",
+                 "-o", str(cal_path)]) == 0
+    capsys.readouterr()
+    assert json.loads(cal_path.read_text())["raw_units"] == "uT"
+    code, out, err = _export(capsys, str(cal_path), "--format", "ardupilot")
+    assert code == 0, err
+    from magsphere.persistence import load_calibration
+
+    cal = load_calibration(str(cal_path))
+    raw_ut = cal.offset + np.random.default_rng(9).normal(scale=60.0, size=(N_SAMPLES, 3))
+    got = ardupilot_correct(parse_parm(out), raw_ut * 10.0)
+    assert _rel_err(got, cal.apply(raw_ut) * 10.0) < REL_TOL
