@@ -75,12 +75,14 @@ def test_base_dependencies_are_the_estimators_only():
     ("cantools", ["simulate", "--samples", "10", "--can-log", "x.log"], "can"),
     ("zenoh", ["demo"], "zenoh"),
     ("rerun", ["replay", "LOG", "--output", "OUT", "--rerun-save", "x.rrd"], "viz"),
+    ("pymavlink", ["fit", "BIN"], "logs"),  # the readers' own check, same one line
 ])
 def test_a_missing_extra_gives_one_line(monkeypatch, capsys, tmp_path, blocked, argv, extra):
     log = tmp_path / "log.csv"
     log.write_text("t,mx,my,mz\n0,1,2,3\n")
-    argv = [str(log) if a == "LOG" else str(tmp_path / "o.csv") if a == "OUT" else a
-            for a in argv]
+    (tmp_path / "flight.bin").write_bytes(b"")
+    names = {"LOG": str(log), "OUT": str(tmp_path / "o.csv"), "BIN": str(tmp_path / "flight.bin")}
+    argv = [names.get(a, a) for a in argv]
     if argv[0] == "run":
         argv += ["--state-dir", str(tmp_path / "state")]
     monkeypatch.chdir(tmp_path)
@@ -90,7 +92,7 @@ def test_a_missing_extra_gives_one_line(monkeypatch, capsys, tmp_path, blocked, 
     command = "magsphere " + argv[0]
     assert code == 2 and out == ""
     assert err.count("\n") == 1 and "Traceback" not in err
-    assert f"needs the '{extra}' extra: pip install 'magsphere[{extra}]'" in err
+    assert f"needs the '{extra}' extra" in err and f"pip install 'magsphere[{extra}]'" in err
     assert err.startswith(command)
     assert not (tmp_path / "state").exists() and not (tmp_path / "x.rrd").exists()
 
