@@ -10,6 +10,8 @@ import threading
 
 from magsphere.extras import require
 from magsphere.online.config import ConfigError
+from magsphere.persistence import sweep_temp_files
+from magsphere.sdnotify import Notifier
 from magsphere.service_config import ENCODINGS, apply_flags, load_service_config
 
 log = logging.getLogger("magsphere.run")
@@ -53,15 +55,18 @@ def main(args: argparse.Namespace) -> int:
     require("magsphere run", cfg.service.transport)  # one line naming the extra if missing
     if cfg.viz.enabled:
         require("magsphere run ([viz] enabled)", "viz", ("rerun",))
-    from magsphere.service import Service, declination_for  # needs the transport's extra
+    from magsphere.service import Service, declination_and_reason  # needs the extra
 
     try:
-        declination = declination_for(cfg)
+        declination, true_heading_reason = declination_and_reason(cfg)
     except (ConfigError, ValueError) as exc:
         sys.stderr.write(f"magsphere run: {exc}\n")
         return 2
     sys.setswitchinterval(cfg.service.gil_switch_interval_s)
+    if cfg.service.state_dir:  # orphans of a writer killed mid-write (kill -9)
+        sweep_temp_files(cfg.service.state_dir)
     service = Service(cfg, declination_deg=declination)
+    service.true_heading_reason = true_heading_reason
     try:
         if cfg.service.transport == "zenoh":
             from magsphere.zenoh_frontend import ZenohFrontend
@@ -84,8 +89,12 @@ def main(args: argparse.Namespace) -> int:
                          f"transport: {exc}\n")
         return 2
 
+    notify = Notifier()  # systemd Type=notify (a no-op outside systemd)
+    service.heartbeat = notify.watchdog_if_due
+
     def stop(signum, _frame) -> None:
         log.info("signal %d: stopping", signum)
+        notify.stopping()  # before the calibrations are persisted
         service.stop_event.set()
 
     if threading.current_thread() is threading.main_thread():
@@ -98,8 +107,10 @@ def main(args: argparse.Namespace) -> int:
             service.vehicle(cfg.service.vehicle)
         log.info("magsphere running: vehicle %s, transport %s, state in %s",
                  cfg.service.vehicle, cfg.service.transport, cfg.service.state_dir)
+        notify.ready(f"serving {cfg.service.vehicle}")
         service.run(args.duration)
     finally:
+        notify.stopping()
         front.close()
         if viz_sink is not None:
             viz_sink.close()
@@ -110,4 +121,5 @@ def main(args: argparse.Namespace) -> int:
             log.info("in-service latency of the last %d headings: p50 %.3f ms, p99 %.3f ms, "
                      "max %.3f ms", st["latency_samples"],
                      st["latency_p50_ms"], st["latency_p99_ms"], st["latency_max_ms"])
+        notify.close()
     return 0
