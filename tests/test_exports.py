@@ -85,15 +85,13 @@ def ros_correct(text: str, raw_flu_t: np.ndarray) -> np.ndarray:
 
 
 # ----------------------------------------------------------------- fixtures
-def _random_calibration(rng, units="uT", convention="symmetric", gain=1.0) -> Calibration:
+def _random_calibration(rng, units="uT", gain=1.0) -> Calibration:
     """A symmetric positive definite soft iron and a hard iron of a few field strengths."""
     q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
     mat = gain * (q @ np.diag(rng.uniform(0.8, 1.25, 3)) @ q.T)
-    if convention == "seed":
-        mat = np.triu(mat)  # the paper's K^-1 is triangular
     return Calibration(
         offset=rng.uniform(-120.0, 120.0, 3), matrix=mat, field_strength=50.0, units=units,
-        convention=convention, seed_model=SeedModel(1.0, 1.0, 1.0, 0.0, 0.0, 0.0),
+        convention="symmetric", seed_model=SeedModel(1.0, 1.0, 1.0, 0.0, 0.0, 0.0),
         quality=FitQuality(1000, 0.9, 0.01, 10.0, True), created="2026-12-18T14:00:00+00:00",
     )
 
@@ -235,7 +233,12 @@ def test_json_is_the_record(tmp_path, capsys, fitted):
 
 # ----------------------------------------------------------------- refusals
 def test_seed_convention_matrix_is_refused(tmp_path, capsys):
-    cal = _random_calibration(np.random.default_rng(5), convention="seed")
+    rng = np.random.default_rng(5)
+    rec = sim.tumble(2000, rng, distortion=sim.Distortion.random(rng, 50.0))
+    est = OnlineCalibrator(field_strength=50.0, convention="seed")  # the paper's K^-1
+    est.update_many(rec.raw, rec.accel)
+    est.finish()
+    cal = est.calibration
     path = _write(tmp_path, cal, raw_units="uT")
     for fmt in ("ardupilot", "px4"):
         out_path = tmp_path / f"x.{fmt}"
