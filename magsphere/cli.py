@@ -12,6 +12,8 @@ Subcommands:
     The calibration service (Zenoh or CAN in and out).
 ``simulate``
     A simulated vehicle publishing raw frames (Zenoh, or a CAN log file).
+``export CAL.json --format ardupilot|px4|ros|json``
+    The calibration as an autopilot's parameter file (docs/exports.md).
 
 Exit codes: 0 a calibration is in force ("accepted"); 3 the log gives no
 acceptable calibration (the record or stderr says why); 2 unreadable input,
@@ -23,7 +25,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import csv
-import dataclasses
+import json
 import math
 import os
 import sys
@@ -33,8 +35,9 @@ from typing import Any
 
 import numpy as np
 
-from magsphere import demo, run, simulate
+from magsphere import __version__, demo, run, simulate
 from magsphere.csvlog import LogChunk, LogFormatError, LogStats, parse_columns
+from magsphere.extras import MissingExtra, extra_for, require
 from magsphere.online.config import ConfigError, EstimatorConfig
 from magsphere.online.estimator import Decision, OnlineCalibrator
 from magsphere.online.heading import magnetic_heading_deg_scalar
@@ -136,14 +139,14 @@ def _stream_log(args: argparse.Namespace) -> tuple[LogStats, Iterator[LogChunk]]
     return stats, all_chunks()
 
 
-def _load_calibration(path: str) -> Calibration:
+def _load_calibration(path: str, what: str = "--calibration") -> Calibration:
     """The record of --calibration (the same reader as the service's warm start)."""
     try:
         cal = load_calibration(path)
     except CalibrationError as exc:
-        raise _UsageError(f"--calibration: {exc}") from None
+        raise _UsageError(f"{what}: {exc}") from None
     if cal is None:
-        raise _UsageError(f"--calibration: {path}: file not found")
+        raise _UsageError(f"{what}: {path}: file not found")
     return cal
 
 
@@ -242,6 +245,7 @@ def _failure_record(
         "quality": quality,
         "units": est.units,
         "created": _now_iso(),
+        "software_version": __version__,
     }
     if field_strength is not None:
         rec["field_strength"] = float(field_strength)
@@ -269,7 +273,8 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         est.update_many(chunk.raw, chunk.accel)
         if args.plot is not None or args.report is not None:
             stride = max(1, log.rows_used // _REPORT_MAX_POINTS)
-            keep.append(LogChunk(chunk.t_s[::stride], chunk.raw[::stride], None))
+            keep.append(LogChunk(chunk.t_s[::stride], chunk.raw[::stride],
+                                 None if chunk.accel is None else chunk.accel[::stride]))
             kept += keep[-1].t_s.shape[0]
         progress.update()
     decision = est.finish()
@@ -280,7 +285,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
 
     cal = est.calibration
     if cal is not None:
-        record = to_record(dataclasses.replace(cal, created=_now_iso()))
+        record = to_record(cal, created=_now_iso(), software_version=__version__)
         code = EXIT_OK
     else:
         record = _failure_record(est, decision, field_strength)
@@ -303,8 +308,10 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         what = "calibration" if code == EXIT_OK else f"record (state {record['state']})"
         _err(f"fit: wrote {what} to {args.output}")
     if args.plot is not None or args.report is not None:
+        accel = (np.concatenate([c.accel for c in keep])
+                 if keep and all(c.accel is not None for c in keep) else None)
         sub = LogChunk(np.concatenate([c.t_s for c in keep]),
-                       np.concatenate([c.raw for c in keep]), None)
+                       np.concatenate([c.raw for c in keep]), accel)
         _write_fit_report(args, log.source, sub, cal, est)
     return code
 
@@ -348,7 +355,7 @@ def _write_fit_report(args: argparse.Namespace, source: str, log: LogChunk,
     from magsphere.viz.report import write_report, write_report_dir  # matplotlib only when asked
 
     reason = "" if cal is not None else est.message
-    kwargs = {"reason": reason, "candidate": est.candidate,
+    kwargs = {"reason": reason, "candidate": est.candidate, "accel": log.accel,
               "title": f"magsphere fit: {os.path.basename(source)}"}
     if args.plot is not None:
         try:
@@ -513,7 +520,73 @@ def _replay_rows(args, log: LogStats, chunks: Iterator[LogChunk], est, out, view
     return EXIT_OK if est.calibration is not None else EXIT_NO_CALIBRATION
 
 
-# ----------------------------------------------------------------- not yet
+# ----------------------------------------------------------------- export
+#: --format of ``export``: (writer key, what the file is).
+EXPORT_FORMATS = {
+    "ardupilot": "ArduPilot .parm (COMPASS_OFS*, DIA*, ODI*, SCALE*)",
+    "px4": "PX4 QGroundControl .params (CAL_MAG{n}_*)",
+    "ros": "ROS 2 parameter YAML (tesla, REP 103 FLU)",
+    "json": "the validated calibration record",
+}
+
+
+def _export_text(args: argparse.Namespace, cal: Calibration, rec: dict[str, Any]) -> str:
+    """The export file's text; ExportError when the target cannot hold the record."""
+    from magsphere import export_text, exports
+
+    if args.format in ("ros", "json") and args.instance is not None:
+        raise _UsageError(f"--instance applies to ardupilot and px4 only, not {args.format}")
+    if args.format == "json":
+        return record_json(rec)
+    header = [
+        f"magsphere {__version__}: {EXPORT_FORMATS[args.format]}",
+        f"from {os.path.basename(args.file)} (created {rec.get('created') or 'unknown'}, "
+        f"model {rec.get('model', 'ellipsoid')}, convention {cal.convention})",
+        f"exported {_now_iso()}",
+    ]
+    instance = 0 if args.instance is None else args.instance
+    if args.format == "ardupilot":
+        params = exports.ardupilot(cal, instance, args.raw_units)
+        text = export_text.ardupilot_parm(params, header)
+    elif args.format == "px4":
+        params = exports.px4(cal, instance, args.raw_units)
+        header.append(f"set CAL_MAG{instance}_ID to the device id of the magnetometer "
+                      "(PX4 applies a calibration only to the device it names)")
+        text = export_text.qgc_params(params, header)
+    else:
+        ros = exports.ros(cal, args.raw_units)
+        notes = () if cal.alignment is None else (
+            "calibration.alignment rotates the corrected field into the body frame (FLU)",)
+        params = exports.ParameterSet("ros", (), notes)
+        text = export_text.ros_yaml(ros, header, notes, extra={
+            "created": str(rec.get("created") or ""), "software_version": __version__})
+    for note in params.notes:
+        _err(f"note: {note}")
+    return text
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from magsphere.exports import ExportError
+
+    cal = _load_calibration(args.file, "CAL.json")
+    with open(args.file, encoding="utf-8") as fh:  # readable: _load_calibration read it
+        rec = json.load(fh)
+    try:
+        text = _export_text(args, cal, rec)
+    except ExportError as exc:
+        raise _UsageError(f"{args.format} cannot represent {args.file}: {exc}") from None
+    if args.output is None:
+        _write_stdout(text)
+        return EXIT_OK
+    try:  # as fit's --output: never over the input, never a torn file
+        with atomic_output(args.output, (args.file,)) as fh:
+            fh.write(text)
+    except OutputError as exc:
+        raise _UsageError(str(exc)) from None
+    _err(f"export: wrote {args.format} parameters to {args.output}")
+    return EXIT_OK
+
+
 # ----------------------------------------------------------------- parser
 def _add_estimator_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
@@ -582,6 +655,7 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="exit codes: 0 calibration accepted, 3 no acceptable calibration, "
                "2 unreadable input or bad arguments",
     )
+    parser.add_argument("--version", action="version", version=f"magsphere {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
     fit = sub.add_parser(
@@ -629,11 +703,50 @@ def build_parser() -> argparse.ArgumentParser:
     _add_reader_options(replay)
     replay.set_defaults(handler=_cmd_replay)
 
+    export = sub.add_parser(
+        "export", help="the calibration as an autopilot's parameter file",
+        description="Write a calibration record in a target's own terms: "
+                    + "; ".join(f"{k}: {v}" for k, v in EXPORT_FORMATS.items())
+                    + ". Conventions and formulas: docs/exports.md. Exit 2 with the reason "
+                    "when the target cannot represent the record.",
+    )
+    export.add_argument("file", metavar="CAL.json", help="calibration record (state accepted)")
+    export.add_argument("--format", required=True, choices=tuple(EXPORT_FORMATS),
+                        help="target")
+    export.add_argument("--instance", type=int, metavar="N",
+                        help="compass instance on the autopilot (default 0; ArduPilot 0..2 "
+                             "= COMPASS_OFS, OFS2, OFS3; PX4 0..3 = CAL_MAG0..3)")
+    export.add_argument("--output", "-o", metavar="FILE",
+                        help="write the file here instead of stdout")
+    export.add_argument("--raw-units", metavar="U",
+                        help="unit of the record's raw samples and offset (T, mT, uT, nT, G, "
+                             "mG) when the record does not say it in 'raw_units'")
+    export.set_defaults(handler=_cmd_export)
+
     demo.add_parser(sub)
 
     run.add_parser(sub)
     simulate.add_parser(sub)
     return parser
+
+
+def _require_extras(args: argparse.Namespace) -> None:
+    """Stop at once, with one line, when the command needs an extra that is missing.
+
+    ``run`` checks its transport's extra itself, once its settings are read.
+    """
+    cmd = args.command
+    if cmd == "fit" and (args.plot is not None or args.report is not None):
+        require("magsphere fit --plot/--report", "viz", ("matplotlib",))
+    elif cmd == "replay" and args.rerun_save is not None:
+        require("magsphere replay --rerun-save", "viz", ("rerun",))
+    elif cmd == "demo" and not args.offline:
+        require("magsphere demo", "zenoh")
+    elif cmd == "simulate":
+        if args.can_log:
+            require("magsphere simulate --can-log", "can")
+        else:
+            require("magsphere simulate", "zenoh")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -644,9 +757,19 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as exc:  # argparse: --help (0) or a usage error (2)
         return exc.code if isinstance(exc.code, int) else EXIT_ERROR
     try:
+        _require_extras(args)
         return args.handler(args)
     except _UsageError as exc:
         _err(f"magsphere {args.command}: {exc}")
+        return EXIT_ERROR
+    except MissingExtra as exc:
+        _err(str(exc))
+        return EXIT_ERROR
+    except ModuleNotFoundError as exc:  # an optional library a deeper import needed
+        extra = extra_for(exc.name)
+        if extra is None:
+            raise
+        _err(str(MissingExtra(f"magsphere {args.command}", extra, exc.name or "")))
         return EXIT_ERROR
     except BrokenPipeError:
         # stdout closed early (e.g. piped into head): nothing more to say

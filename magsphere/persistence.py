@@ -24,9 +24,9 @@ from magsphere.online.record import (
     RecordReason,
     from_record,
     parse_record_json,
-    to_record,
 )
 from magsphere.online.types import Calibration
+from magsphere.provenance import record_of
 
 log = logging.getLogger(__name__)
 
@@ -87,7 +87,7 @@ def record_json(record: dict[str, Any]) -> str:
 def save_calibration(path: str, cal: Calibration) -> None:
     """Persist an accepted calibration atomically; raises PersistError."""
     try:
-        write_text_atomic(path, record_json(to_record(cal)))
+        write_text_atomic(path, record_json(record_of(cal)))
     except OSError as exc:
         raise PersistError(exc.errno, f"cannot persist the calibration to {path}: {exc}") from exc
 

@@ -8,10 +8,10 @@ import signal
 import sys
 import threading
 
+from magsphere.extras import require
 from magsphere.online.config import ConfigError
 from magsphere.persistence import sweep_temp_files
 from magsphere.sdnotify import Notifier
-from magsphere.service import Service, declination_and_reason
 from magsphere.service_config import ENCODINGS, apply_flags, load_service_config
 
 log = logging.getLogger("magsphere.run")
@@ -53,6 +53,18 @@ def main(args: argparse.Namespace) -> int:
                           listen=args.listen, connect=args.connect, state_dir=args.state_dir,
                           encoding=args.encoding, field_strength=args.field_strength,
                           ros2=args.ros2)
+    except (ConfigError, ValueError) as exc:
+        sys.stderr.write(f"magsphere run: {exc}\n")
+        return 2
+    if cfg.ros2.enabled:
+        require("magsphere run --ros2", "ros2")  # one line naming the extra if missing
+    else:
+        require("magsphere run", cfg.service.transport)
+    if cfg.viz.enabled:
+        require("magsphere run ([viz] enabled)", "viz", ("rerun",))
+    from magsphere.service import Service, declination_and_reason  # needs the extra
+
+    try:
         declination, true_heading_reason = declination_and_reason(cfg)
     except (ConfigError, ValueError) as exc:
         sys.stderr.write(f"magsphere run: {exc}\n")

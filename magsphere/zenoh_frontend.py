@@ -5,8 +5,9 @@ from __future__ import annotations
 import logging
 import threading
 
-from magsphere import vehicle_id
+from magsphere import __version__, vehicle_id
 from magsphere.online.types import Calibration, HeadingOutput
+from magsphere.provenance import created_of
 from magsphere.service import Frame, Service
 from magsphere.service_config import ServiceConfig
 from magsphere.transport import wire
@@ -156,7 +157,8 @@ class ZenohFrontend:
                 comp.put(payload)
 
     def calibration(self, vehicle: str, cal: Calibration) -> None:
-        payload = wire.calibration_to_json(cal)
+        payload = wire.calibration_to_json(cal, created=created_of(cal),
+                                           software_version=__version__)
         with self._lock:
             self._records[vehicle] = payload
         self._pub(vehicle, "calibration", self.keys.calibration, wire.ENCODING_JSON).put(payload)
