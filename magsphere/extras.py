@@ -18,6 +18,7 @@ EXTRA_MODULES: dict[str, tuple[str, ...]] = {
     "can": ("can", "cantools", "orjson", "wmm"),
     "viz": ("rerun", "matplotlib"),
     "logs": ("pymavlink", "pyulog", "rosbags"),
+    "ros2": ("zenoh", "orjson", "wmm", "rosbags", "xxhash"),
 }
 
 

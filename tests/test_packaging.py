@@ -64,7 +64,7 @@ def test_base_dependencies_are_the_estimators_only():
         "numpy", "scipy", "filterpy"}
     opt = PYPROJECT["project"]["optional-dependencies"]
     assert set(extras.EXTRA_MODULES) <= set(opt)
-    assert opt["all"] == ["magsphere[zenoh,can,viz,logs]"]
+    assert opt["all"] == ["magsphere[zenoh,can,viz,logs,ros2]"]
     assert "magsphere[all]" in opt["test"]  # the README's commands keep working
 
 
