@@ -47,6 +47,13 @@ def write_text_atomic(path: str, text: str, *, durable: bool = True) -> None:
         raise
 
 
+def calibration_path(state_dir: str, vehicle: str) -> str:
+    """Where a vehicle's record lives: ``STATE_DIR/<vehicle>.calibration.json`` (characters
+    other than letters, digits, ``-_.`` replaced by ``_``)."""
+    safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in vehicle)
+    return os.path.join(state_dir, f"{safe}.calibration.json")
+
+
 def _finite_or_none(value: Any) -> Any:
     if isinstance(value, float) and not math.isfinite(value):
         return None

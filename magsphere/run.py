@@ -33,6 +33,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--encoding", choices=ENCODINGS, help="of everything published")
     p.add_argument("--field-strength", type=float, metavar="F",
                    help="expected |field| after correction (unit from the config, default uT)")
+    p.add_argument("--shard", action="store_true",
+                   help="with --vehicle '*': share the vehicles with the other live instances "
+                        "([fleet] shard = true)")
     p.add_argument("--duration", type=float, metavar="S",
                    help="stop after S seconds (default: run until SIGTERM/SIGINT)")
     p.add_argument("--log-level", default="INFO", help="logging level (default INFO)")
@@ -46,7 +49,8 @@ def main(args: argparse.Namespace) -> int:
     try:
         cfg = apply_flags(load_service_config(args.config), vehicle=args.vehicle,
                           listen=args.listen, connect=args.connect, state_dir=args.state_dir,
-                          encoding=args.encoding, field_strength=args.field_strength)
+                          encoding=args.encoding, field_strength=args.field_strength,
+                          shard=args.shard)
         declination = declination_for(cfg)
     except (ConfigError, ValueError) as exc:
         sys.stderr.write(f"magsphere run: {exc}\n")

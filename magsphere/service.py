@@ -22,6 +22,7 @@ import queue
 import threading
 import time
 from collections import Counter
+from collections.abc import Callable
 from typing import Any, NamedTuple, Protocol
 
 import numpy as np
@@ -160,6 +161,12 @@ class Service:
         self._latency_ns = np.zeros(LATENCY_WINDOW, dtype=np.int64)
         self._latency_n = 0
         self._round_latency: dict[str, Any] | None = None  # of the current status round
+        #: Called on the processing thread at every periodic() (a sharded fleet's
+        #: handovers, magsphere/shard.py); exceptions are logged, never raised.
+        self.housekeeping: list[Callable[[], None]] = []
+        #: When set, a pipeline is created only for the vehicles it admits (a sharded
+        #: fleet: not for a vehicle just handed over whose frames were still queued).
+        self.admit: Callable[[str], bool] | None = None
 
     # -------------------------------------------------------------- intake
     def submit(self, frame: Frame) -> None:
@@ -194,7 +201,8 @@ class Service:
         p = self.vehicles.get(vehicle_id)
         if p is not None:
             return p
-        if len(self.vehicles) >= self.cfg.service.max_vehicles:
+        if len(self.vehicles) >= self.cfg.service.max_vehicles or (
+                self.admit is not None and not self.admit(vehicle_id)):
             return None
         svc = self.cfg.service
         settings = VehicleSettings(
@@ -213,6 +221,24 @@ class Service:
                  "warm start" if p.estimator.calibration is not None else "cold start")
         self._announce(vehicle_id, p)
         return p
+
+    def forget(self, vehicle_id: str) -> bool:
+        """Stop serving a vehicle (processing thread only): its held raw samples are
+        used, its calibration persisted, and its pipeline and stream state dropped; a
+        later frame creates it anew (from the state folder). False if it had none."""
+        held = self._held.get(vehicle_id)
+        if held:
+            self._release(vehicle_id, len(held), None)
+        p = self.vehicles.pop(vehicle_id, None)
+        for d in (self._held, self._accel_streams, self._first_mag):
+            d.pop(vehicle_id, None)
+        for kind in ("accel", "gyro"):
+            self._ahead.pop((vehicle_id, kind), None)
+        if p is None:
+            return False
+        p.persist_if_due()
+        log.info("vehicle %s: pipeline dropped", vehicle_id)
+        return True
 
     def _decode(self, f: Frame) -> Any:
         if isinstance(f.payload, (MagSample, AccelSample, GyroSample)):
@@ -235,7 +261,8 @@ class Service:
         try:
             p = self.vehicle(f.vehicle)
             if p is None:
-                self._dropped("too_many_vehicles")
+                self._dropped("vehicle_not_served" if self.admit is not None and not
+                              self.admit(f.vehicle) else "too_many_vehicles")
                 return None
             arrived = f.received_ns * 1e-9 if f.received_ns else time.monotonic()
             out = self._dispatch(p, f.vehicle, sample, arrived)
@@ -476,6 +503,8 @@ class Service:
         fleet's status messages and calibration writes do not stall the frames
         queued behind them (300 vehicles take tens of ms in one go).
         """
+        for fn in self.housekeeping:
+            _safe(fn)
         now = time.monotonic()
         if now - self._last_status >= self.cfg.service.status_period_s:
             self._last_status = now

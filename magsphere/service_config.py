@@ -315,6 +315,49 @@ class VizSection:
 
 
 @dataclass(frozen=True)
+class FleetSection:
+    """``[fleet]``: several ``--vehicle '*'`` instances sharing the vehicles (docs/service.md).
+
+    With ``shard = true`` each instance declares a liveliness token
+    ``<instances_key>/<instance id>``, watches the others' and serves the vehicles
+    that rendezvous hashing gives it over the live set; it keeps every other
+    vehicle's latest accepted calibration record in its state folder, so it
+    warm-starts the vehicles it takes over.
+    """
+
+    #: Share the vehicles with the other live instances (needs service.vehicle = "*").
+    shard: bool = False
+    #: This instance's id (one key chunk); "" = host name, process id and a random suffix.
+    instance_id: str = ""
+    #: Key prefix of the instances' liveliness tokens; instances with the same prefix
+    #: share one fleet.
+    instances_key: str = "magsphere/instances"
+    #: Key prefix where each instance answers gets with the calibration records it
+    #: holds (``<records_key>/<vehicle>``); a joining instance fetches them at start.
+    records_key: str = "magsphere/fleet/records"
+    #: How long (s) an instance goes on serving a vehicle after another live instance
+    #: took it over (the new owner settles meanwhile); both serve it in that time.
+    handover_window_s: float = 1.0
+    #: How long (s) a starting instance waits for the live set and the records of the
+    #: others before it serves.
+    join_timeout_s: float = 2.0
+
+    def __post_init__(self) -> None:
+        if self.instance_id and any(c in self.instance_id for c in "/*$?# "):
+            raise ConfigError(f"fleet.instance_id: not a usable key chunk: {self.instance_id!r}")
+        for name in ("instances_key", "records_key"):
+            v = getattr(self, name)
+            if not v or v.startswith("/") or v.endswith("/") or any(c in v for c in "*$?# "):
+                raise ConfigError(f"fleet.{name}: not a usable key prefix: {v!r}")
+        if not (math.isfinite(self.handover_window_s) and 0 <= self.handover_window_s <= 60):
+            raise ConfigError(f"fleet.handover_window_s: must be in [0, 60] s, got "
+                              f"{self.handover_window_s!r}")
+        if not (math.isfinite(self.join_timeout_s) and 0 < self.join_timeout_s <= 60):
+            raise ConfigError(f"fleet.join_timeout_s: must be in (0, 60] s, got "
+                              f"{self.join_timeout_s!r}")
+
+
+@dataclass(frozen=True)
 class ServiceConfig:
     """The whole configuration of ``magsphere run``."""
 
@@ -326,6 +369,13 @@ class ServiceConfig:
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     viz: VizSection = field(default_factory=VizSection)
     checks: ChecksSection = field(default_factory=ChecksSection)
+    fleet: FleetSection = field(default_factory=FleetSection)
+
+    def __post_init__(self) -> None:
+        if self.fleet.shard and (self.service.vehicle != "*" or self.service.transport != "zenoh"):
+            raise ConfigError("fleet.shard: sharding needs a Zenoh fleet: service.vehicle = "
+                              f"\"*\" (--vehicle '*') and transport \"zenoh\"; got vehicle "
+                              f"{self.service.vehicle!r}, transport {self.service.transport!r}")
 
 
 def _one_of(name: str, value: str, allowed: tuple[str, ...]) -> None:
@@ -427,6 +477,7 @@ def apply_flags(
     state_dir: str | None = None,
     encoding: str | None = None,
     field_strength: float | None = None,
+    shard: bool | None = None,
 ) -> ServiceConfig:
     """Command-line flags over the file (only the flags given)."""
     svc, zen = cfg.service, cfg.zenoh
@@ -444,11 +495,13 @@ def apply_flags(
         zen_changes["listen"] = tuple(listen)
     if connect:
         zen_changes["connect"] = tuple(connect)
+    fleet = cfg.fleet if not shard else dataclasses.replace(cfg.fleet, shard=True)
     try:
         return dataclasses.replace(
             cfg,
             service=dataclasses.replace(svc, **svc_changes) if svc_changes else svc,
             zenoh=dataclasses.replace(zen, **zen_changes) if zen_changes else zen,
+            fleet=fleet,
         )
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"command line: {exc}") from None

@@ -34,7 +34,12 @@ from magsphere.online.types import (
     MagSample,
 )
 from magsphere.pairing import History
-from magsphere.persistence import PersistError, load_calibration, save_calibration
+from magsphere.persistence import (
+    PersistError,
+    calibration_path,
+    load_calibration,
+    save_calibration,
+)
 from magsphere.service_config import ChecksSection
 
 log = logging.getLogger(__name__)
@@ -135,8 +140,7 @@ class VehiclePipeline:
         d = self.settings.state_dir
         if d is None:
             return None
-        safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in self.settings.vehicle)
-        return os.path.join(d, f"{safe}.calibration.json")
+        return calibration_path(d, self.settings.vehicle)
 
     def _load(self) -> Calibration | None:
         path = self.state_path

@@ -54,6 +54,12 @@ class ZenohFrontend:
         self._subs: list = []
         self._queryable = None
         self.encoding = cfg.service.encoding
+        self.shard = None  # a sharded fleet instance (magsphere/shard.py)
+        if cfg.fleet.shard:
+            from magsphere.shard import FleetShard
+
+            self.shard = FleetShard(cfg, self.link, service, self.forget)
+            service.admit = self.shard.admits
 
     # ------------------------------------------------------------------ start
     def start(self) -> None:
@@ -64,13 +70,19 @@ class ZenohFrontend:
             streams.append(("accel", self.keys.accel))
         if self.cfg.service.gyro_fusion:
             streams.append(("gyro", self.keys.gyro))
+        shard = self.shard
+        if shard is not None:
+            shard.join()  # the live set and the others' records before any frame
         for kind, template in streams:  # a fleet: each vehicle's key declared (cached routes)
             self._subs.append(self.link.subscribe(
                 key_for(template, vid), self._on_frame(kind, template),
-                declare_keys=2 * self.cfg.service.max_vehicles))
+                declare_keys=2 * self.cfg.service.max_vehicles,
+                accept=shard.accept(template) if shard is not None else None))
         self._queryable = self.link.queryable(key_for(self.keys.calibration, vid), self._on_query)
         if not self.fleet:
             self._alive(self.cfg.service.vehicle)
+        if shard is not None:
+            shard.announce()
         log.info("zenoh %s session open: listen %s connect %s, subscribed %s",
                  self.cfg.zenoh.mode, list(self.cfg.zenoh.listen), list(self.cfg.zenoh.connect),
                  [key_for(t, vid) for _, t in streams])
@@ -156,11 +168,33 @@ class ZenohFrontend:
     def status(self, vehicle: str, status: dict) -> None:
         # sessions gone and back; the link's counters (callback errors, keys declared...)
         status.setdefault("zenoh", {**self.link.connections(), "counters": self.link.counters})
+        if self.shard is not None and "fleet" not in status:
+            fl = self.shard.status()
+            status["fleet"] = fl
+            for k in ("owned_vehicles", "handovers_in", "handovers_out", "double_served_s"):
+                status[k] = fl[k]
         self._pub(vehicle, "status", self.keys.status, wire.ENCODING_JSON).put(
             wire.status_to_json(status))
 
+    def forget(self, vehicle: str) -> None:
+        """No outputs for ``vehicle`` any more (handed over to another instance):
+        its publishers, liveliness token and queryable answer go."""
+        for k in [k for k in self._pubs if k[0] == vehicle]:
+            self._pubs.pop(k).undeclare()
+        self._outs.pop(vehicle, None)
+        tok = self._tokens.pop(vehicle, None)
+        if tok is not None:
+            try:
+                tok.undeclare()
+            except Exception:  # noqa: BLE001 - the session may be closing
+                pass
+        with self._lock:
+            self._records.pop(vehicle, None)
+
     # ------------------------------------------------------------------ stop
     def close(self) -> None:
+        if self.shard is not None:
+            self.shard.close()
         for tok in self._tokens.values():
             try:
                 tok.undeclare()

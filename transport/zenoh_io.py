@@ -460,6 +460,8 @@ class Subscription:
         self.key_expr = key_expr
         self.received = 0
         self.errors = 0
+        #: samples refused by the subscription's ``accept`` filter (approximate)
+        self.refused = 0
         self._sub: Any = None
         #: concrete keys seen on a wildcard subscription -> their declared KeyExpr (None: not)
         self._declared: dict[str, Any] = {}
@@ -655,7 +657,8 @@ class ZenohLink:
 
     # -- pub/sub -------------------------------------------------------------
     def subscribe(self, key_expr: str, callback: SampleCallback, *,
-                  declare_keys: int = DECLARE_KEYS_MAX) -> Subscription:
+                  declare_keys: int = DECLARE_KEYS_MAX,
+                  accept: Callable[[str], bool] | None = None) -> Subscription:
         """Call ``callback(key, payload, encoding, attachment)`` for every PUT on ``key_expr``.
 
         Runs on a Zenoh thread; keep it short. Exceptions are caught, logged and
@@ -668,6 +671,11 @@ class ZenohLink:
         docs/service.md). Samples of keys past the cap are delivered all the same,
         routed uncached, and counted in ``counters["samples_keys_over_cap"]``; a key
         Zenoh refuses to declare is counted in ``counters["keys_not_declared"]``.
+
+        ``accept(key)``, when given, is asked first: a sample whose key it refuses
+        is counted (``Subscription.refused``) and goes no further (no payload copy,
+        no callback). A sharded fleet instance filters the vehicles it does not
+        serve this way.
         """
         _check_key(key_expr)
         sub = Subscription(key_expr)
@@ -681,6 +689,9 @@ class ZenohLink:
                     self._count("deletes_ignored")
                     return
                 key = str(sample.key_expr)
+                if accept is not None and not accept(key):
+                    sub.refused += 1  # a lost increment under a thread race is harmless
+                    return
                 with self._lock:  # callbacks may run on several zenoh threads
                     sub.received += 1
                     self._counters["received"] += 1
@@ -854,6 +865,65 @@ class ZenohLink:
             raise TransportError(f"cannot declare liveliness token {key!r}: {exc}") from exc
         self._entities.append(tok)
         return tok
+
+    def watch_liveliness(self, key_expr: str,
+                         callback: Callable[[str, bool], None]) -> Any:
+        """Call ``callback(key, alive)`` as tokens under ``key_expr`` appear (True) and
+        go (False), the tokens alive now included (Zenoh's ``history``).
+
+        Runs on a Zenoh thread; exceptions are caught, logged and counted
+        (``counters["callback_errors"]``). Returns the subscriber (``undeclare()``).
+        """
+        _check_key(key_expr)
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            try:
+                callback(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+            except BaseException:  # nothing may escape into zenoh's thread
+                n = self._count("callback_errors")
+                if n <= _LOG_FIRST:
+                    log.exception("liveliness callback for %s raised", key_expr)
+
+        try:
+            sub = self.session.liveliness().declare_subscriber(key_expr, on_sample,
+                                                               history=True)
+        except zenoh.ZError as exc:
+            raise TransportError(f"cannot watch liveliness {key_expr!r}: {exc}") from exc
+        self._entities.append(sub)
+        return sub
+
+    def queryable_many(self, key: str,
+                       handler: Callable[[str], list[tuple[str, bytes, str]]]) -> Any:
+        """Answer gets on ``key`` (a key expression) with every ``(reply key, payload,
+        encoding)`` that ``handler(query_key)`` returns (none: no reply).
+
+        Reply keys must lie within the query's key expression (Zenoh's rule);
+        others are skipped and counted (``counters["replies_outside_query"]``).
+        """
+        _check_key(key)
+
+        def on_query(query: zenoh.Query) -> None:
+            try:
+                with query:  # finalized when done (see queryable)
+                    self._count("queries")
+                    qkey = str(query.key_expr)
+                    want = zenoh.KeyExpr(qkey)
+                    for rkey, payload, encoding in handler(qkey):
+                        if not want.intersects(zenoh.KeyExpr(rkey)):
+                            self._count("replies_outside_query")
+                            continue
+                        query.reply(rkey, payload, encoding=zenoh.Encoding(encoding))
+            except BaseException:  # nothing may escape into zenoh's thread
+                n = self._count("query_handler_errors")
+                if n <= _LOG_FIRST:
+                    log.exception("query handler for %s raised", key)
+
+        try:
+            q = self.session.declare_queryable(key, on_query)
+        except zenoh.ZError as exc:
+            raise TransportError(f"cannot declare queryable on {key!r}: {exc}") from exc
+        self._entities.append(q)
+        return q
 
     def liveliness_alive(self, key_expr: str, timeout_s: float) -> list[str]:
         """Sorted keys of the liveliness tokens alive under ``key_expr``."""
