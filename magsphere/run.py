@@ -36,6 +36,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--shard", action="store_true",
                    help="with --vehicle '*': share the vehicles with the other live instances "
                         "([fleet] shard = true)")
+    p.add_argument("--instance-id", metavar="ID",
+                   help="this instance's id in a sharded fleet ([fleet] instance_id); keep it "
+                        "across restarts so the instance takes back the same vehicles")
     p.add_argument("--duration", type=float, metavar="S",
                    help="stop after S seconds (default: run until SIGTERM/SIGINT)")
     p.add_argument("--log-level", default="INFO", help="logging level (default INFO)")
@@ -50,7 +53,7 @@ def main(args: argparse.Namespace) -> int:
         cfg = apply_flags(load_service_config(args.config), vehicle=args.vehicle,
                           listen=args.listen, connect=args.connect, state_dir=args.state_dir,
                           encoding=args.encoding, field_strength=args.field_strength,
-                          shard=args.shard)
+                          shard=args.shard, instance_id=args.instance_id)
         declination = declination_for(cfg)
     except (ConfigError, ValueError) as exc:
         sys.stderr.write(f"magsphere run: {exc}\n")

@@ -478,6 +478,7 @@ def apply_flags(
     encoding: str | None = None,
     field_strength: float | None = None,
     shard: bool | None = None,
+    instance_id: str | None = None,
 ) -> ServiceConfig:
     """Command-line flags over the file (only the flags given)."""
     svc, zen = cfg.service, cfg.zenoh
@@ -495,8 +496,13 @@ def apply_flags(
         zen_changes["listen"] = tuple(listen)
     if connect:
         zen_changes["connect"] = tuple(connect)
-    fleet = cfg.fleet if not shard else dataclasses.replace(cfg.fleet, shard=True)
+    fleet_changes: dict[str, Any] = {}
+    if shard:
+        fleet_changes["shard"] = True
+    if instance_id is not None:
+        fleet_changes["instance_id"] = instance_id
     try:
+        fleet = dataclasses.replace(cfg.fleet, **fleet_changes) if fleet_changes else cfg.fleet
         return dataclasses.replace(
             cfg,
             service=dataclasses.replace(svc, **svc_changes) if svc_changes else svc,

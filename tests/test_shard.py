@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import shlex
 import subprocess
 import sys
 from collections import Counter
@@ -17,7 +18,7 @@ from magsphere.online.config import ConfigError, EstimatorConfig
 from magsphere.online.record import to_record
 from testkit import ROOT, child_env
 
-from magsphere import rendezvous, simulate
+from magsphere import cli, rendezvous, simulate
 from magsphere.ownership import Event, Ownership, Role, next_role
 from magsphere.persistence import calibration_path, load_calibration
 from magsphere.replica import Offer, RecordReplica
@@ -197,3 +198,21 @@ def test_shard_needs_a_zenoh_fleet() -> None:
 def test_impossible_fleet_values_are_refused(table, key) -> None:
     with pytest.raises(ConfigError, match=f"fleet.{key}"):
         config_from_document({"service": {"vehicle": "*"}, "fleet": table})
+
+
+def test_systemd_template_runs_sharded_instances() -> None:
+    """configs/magsphere@.service: its ExecStart parses as `magsphere run` and gives each
+    instance a stable id and its own state folder."""
+    text = (ROOT / "configs" / "magsphere@.service").read_text()
+    svc = dict(line.split("=", 1) for line in text.splitlines()
+               if "=" in line and not line.startswith("#"))
+    argv = shlex.split(svc["ExecStart"])
+    assert argv[0].endswith("/magsphere")
+    args = cli.build_parser().parse_args(argv[1:])
+    assert args.vehicle == "*" and args.shard
+    assert args.instance_id == "%H-%i" and args.state_dir == "/var/lib/magsphere/%i"
+    assert svc["StateDirectory"] == "magsphere/%i" and svc["Restart"] == "on-failure"
+    assert svc["KillSignal"] == "SIGTERM" and svc["User"] not in ("root", "0")
+    cfg = apply_flags(config_from_document({}), vehicle=args.vehicle, shard=args.shard,
+                      instance_id="host-1")
+    assert cfg.fleet.shard and cfg.fleet.instance_id == "host-1"
