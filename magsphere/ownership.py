@@ -70,8 +70,8 @@ class Handover:
 class Ownership:
     """Roles of the vehicles seen, for instance ``me``; thread-safe.
 
-    ``serves`` runs on transport threads for every frame: a dict lookup, the
-    dict being replaced (not mutated) when roles change.
+    ``serves`` runs on transport threads for every frame: a dict lookup; the dict
+    is replaced, not rebuilt in place, when the live set changes roles.
     """
 
     def __init__(self, me: str, window_s: float,
@@ -108,9 +108,9 @@ class Ownership:
                 self.counters["vehicles_over_known_cap"] += 1
                 return mine
             self._roles[vehicle] = Role.OWNED if mine else Role.NOT_OWNED
-            serve = dict(self._serve)
-            serve[vehicle] = mine
-            self._serve = serve
+            # in place: a new key next to lookups on other threads is safe (one
+            # bytecode under the GIL); a copy per new vehicle would be O(n^2) for a fleet
+            self._serve[vehicle] = mine
             return mine
 
     def role(self, vehicle: str) -> Role:
