@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from magsphere import vehicle_id
 from magsphere.online.config import ConfigError, EstimatorConfig
 from magsphere.online.heading_filter import HeadingFilterConfig
 from magsphere.settings import estimator_config_from_table, unknown_key
@@ -83,11 +84,10 @@ class ServiceSection:
     estimator_backlog: int = 50_000
 
     def __post_init__(self) -> None:
-        bad = any(c in self.vehicle for c in "/?#$ ") or (
-            "*" in self.vehicle and self.vehicle != "*"
-        )
-        if not self.vehicle or bad:
-            raise ConfigError(f"service.vehicle: not a usable vehicle id: {self.vehicle!r}")
+        why = None if self.vehicle == "*" else vehicle_id.problem(self.vehicle)
+        if why is not None:
+            raise ConfigError(f"service.vehicle: not a usable vehicle id "
+                              f"{vehicle_id.shown(self.vehicle)}: {why} ('*' serves a fleet)")
         _one_of("service.transport", self.transport, TRANSPORTS)
         _one_of("service.encoding", self.encoding, ENCODINGS)
         _one_of("service.convention", self.convention, ("symmetric", "seed"))
@@ -107,7 +107,10 @@ class ServiceSection:
                 raise ConfigError(f"service.{name}: must be >= 1, got {getattr(self, name)!r}")
         for name in ("mount", "imu_mount"):
             m = np.array(getattr(self, name), dtype=float)
-            if m.shape != (3, 3) or not np.allclose(m @ m.T, np.eye(3), atol=1e-6) or (
+            # entries of a rotation lie in [-1, 1]: checked first, so that a huge
+            # entry is refused without overflowing the product (benchmarks.fuzz)
+            if m.shape != (3, 3) or not np.all(np.abs(m) <= 1.0 + 1e-6) or not np.allclose(
+                    m @ m.T, np.eye(3), atol=1e-6) or (
                 abs(np.linalg.det(m) - 1.0) > 1e-6
             ):
                 raise ConfigError(
@@ -182,6 +185,9 @@ class ZenohSection:
     config_file: str = ""
     #: Client mode: how long to try the router at start (ms).
     connect_timeout_ms: int = 2000
+    #: Listening on a non-loopback address needs authentication in config_file
+    #: (user/password or mutual TLS); true starts without it all the same.
+    allow_unauthenticated_remote: bool = False
     #: Subscribe to the accelerometer stream (the gyro stream is subscribed to
     #: when service.gyro_fusion is true).
     accel: bool = True
@@ -402,7 +408,10 @@ def _coerce(where: str, hint: Any, value: Any) -> Any:
     if hint is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{where}: expected a number, got {value!r}")
-        return float(value)
+        try:
+            return float(value)
+        except OverflowError:  # a 400-digit integer (found by benchmarks.fuzz)
+            raise ConfigError(f"{where}: number out of range") from None
     if hint is str:
         if not isinstance(value, str):
             raise ConfigError(f"{where}: expected a string, got {value!r}")
@@ -464,6 +473,12 @@ def load_service_config(path: str | None) -> ServiceConfig:
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read settings file: {exc.strerror or exc}") from None
     except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    except UnicodeDecodeError as exc:  # tomllib decodes the bytes itself (found by fuzzing)
+        raise ConfigError(f"{path}: not UTF-8 text: {exc.reason} at byte {exc.start}") from None
+    except RecursionError:  # tomllib recurses per nested array (found by fuzzing)
+        raise ConfigError(f"{path}: not valid TOML: nested too deeply") from None
+    except ValueError as exc:  # e.g. an integer of more than 4300 digits (found by fuzzing)
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
     return config_from_document(doc, os.fspath(path))
 

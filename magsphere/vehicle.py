@@ -21,6 +21,7 @@ import os
 import time
 from dataclasses import dataclass
 
+from magsphere import vehicle_id
 from magsphere.online.config import EstimatorConfig
 from magsphere.online.estimator import OnlineCalibrator
 from magsphere.online.heading import magnetic_heading_deg_scalar, true_heading_deg_scalar
@@ -34,12 +35,7 @@ from magsphere.online.types import (
     MagSample,
 )
 from magsphere.pairing import History
-from magsphere.persistence import (
-    PersistError,
-    calibration_path,
-    load_calibration,
-    save_calibration,
-)
+from magsphere.persistence import PersistError, load_calibration, save_calibration
 from magsphere.service_config import ChecksSection
 
 log = logging.getLogger(__name__)
@@ -140,7 +136,7 @@ class VehiclePipeline:
         d = self.settings.state_dir
         if d is None:
             return None
-        return calibration_path(d, self.settings.vehicle)
+        return os.path.join(d, vehicle_id.state_file_name(self.settings.vehicle))
 
     def _load(self) -> Calibration | None:
         path = self.state_path
