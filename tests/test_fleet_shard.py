@@ -143,6 +143,14 @@ def _settled(seen: Seen, instances: list[str], since: float) -> bool:
     return seen.servers(since) == _expected(instances)
 
 
+def _handed_out(seen: Seen, instances: list[str], total: int) -> bool:
+    """The newest statuses of these instances count ``total`` handovers out, none running."""
+    with seen.lock:
+        fl = [seen.by_instance.get(i, {}) for i in instances]
+    return (all(f.get("handing_out") == 0 for f in fl)
+            and sum(f.get("handovers_out", 0) for f in fl) == total)
+
+
 def _double_served(heads: list[tuple[float, int, str, bool]], t0: float) -> list[float]:
     """Lengths (s) of the stretches after t0 in which a vehicle's seqs were answered twice
     (a stretch ends where no seq was answered twice for 10 sample periods)."""
@@ -243,9 +251,9 @@ def test_kill_restart_and_join_hand_over_with_replicated_calibrations(tmp_path) 
         procs["i3"] = instance("i3")
         procs["i3"].wait_log("magsphere running")
         live = ["i1", "i2", "i3"]
-        assert wait_until(lambda: _settled(seen, live, time.monotonic() - 0.6) and
-                          all(seen.by_instance.get(i, {}).get("handing_out") == 0
-                              for i in live), 10.0, 0.05), seen.servers(t_back)
+        assert wait_until(lambda: _handed_out(seen, live, len(lost)) and
+                          _settled(seen, live, time.monotonic() - 0.6), 10.0, 0.05), (
+            seen.servers(t_back), seen.by_instance)
 
         # -- a fourth instance joins: only its vehicles move, about a quarter
         before = _expected(live)
@@ -259,9 +267,10 @@ def test_kill_restart_and_join_hand_over_with_replicated_calibrations(tmp_path) 
         # about a quarter: 9 of 60 with these ids (a binomial draw, 15 +- 3.4 expected;
         # tests/test_shard.py shows the fraction on 1000 ids)
         assert 0.1 <= len(moved) / len(VEHICLES) <= 0.4, len(moved)
-        assert wait_until(lambda: _settled(seen, live, time.monotonic() - 0.6) and
-                          all(seen.by_instance.get(i, {}).get("handing_out") == 0
-                              for i in live), 10.0, 0.05), seen.servers(t_join)
+        # (the statuses' counters, not only who publishes: a status may predate the join)
+        assert wait_until(lambda: _handed_out(seen, live, len(lost) + len(moved)) and
+                          _settled(seen, live, time.monotonic() - 0.6), 10.0, 0.05), (
+            seen.servers(t_join), seen.by_instance)
         t_end = time.monotonic()
         time.sleep(0.5)
         sim_alive = sim.proc.poll() is None
