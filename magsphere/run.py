@@ -41,6 +41,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--instance-id", metavar="ID",
                    help="this instance's id in a sharded fleet ([fleet] instance_id); keep it "
                         "across restarts so the instance takes back the same vehicles")
+    p.add_argument("--ros2", action="store_true", default=None,
+                   help="be a ROS 2 node on rmw_zenoh's wire protocol ([ros2] of the config; "
+                        "docs/ros2.md)")
     p.add_argument("--duration", type=float, metavar="S",
                    help="stop after S seconds (default: run until SIGTERM/SIGINT)")
     p.add_argument("--log-level", default="INFO", help="logging level (default INFO)")
@@ -55,7 +58,8 @@ def main(args: argparse.Namespace) -> int:
         cfg = apply_flags(load_service_config(args.config), vehicle=args.vehicle,
                           listen=args.listen, connect=args.connect, state_dir=args.state_dir,
                           encoding=args.encoding, field_strength=args.field_strength,
-                          shard=args.shard, instance_id=args.instance_id)
+                          shard=args.shard, instance_id=args.instance_id,
+                          ros2=args.ros2)
         declination, true_heading_reason = declination_and_reason(cfg)
     except (ConfigError, ValueError) as exc:
         sys.stderr.write(f"magsphere run: {exc}\n")
@@ -65,8 +69,13 @@ def main(args: argparse.Namespace) -> int:
         sweep_temp_files(cfg.service.state_dir)
     service = Service(cfg, declination_deg=declination)
     service.true_heading_reason = true_heading_reason
+    transport = "ros2" if cfg.ros2.enabled else cfg.service.transport
     try:
-        if cfg.service.transport == "zenoh":
+        if cfg.ros2.enabled:
+            from magsphere.ros2_frontend import Ros2Frontend
+
+            front = Ros2Frontend(service, cfg)
+        elif cfg.service.transport == "zenoh":
             from magsphere.zenoh_frontend import ZenohFrontend
 
             front = ZenohFrontend(service, cfg)
@@ -83,8 +92,7 @@ def main(args: argparse.Namespace) -> int:
             service.sinks.append(viz_sink)
         front.start()
     except Exception as exc:  # a transport that cannot start: say why, exit 2
-        sys.stderr.write(f"magsphere run: cannot start the {cfg.service.transport} "
-                         f"transport: {exc}\n")
+        sys.stderr.write(f"magsphere run: cannot start the {transport} transport: {exc}\n")
         return 2
 
     notify = Notifier()  # systemd Type=notify (a no-op outside systemd)
@@ -104,7 +112,7 @@ def main(args: argparse.Namespace) -> int:
             # published and answers gets from the start.
             service.vehicle(cfg.service.vehicle)
         log.info("magsphere running: vehicle %s, transport %s, state in %s",
-                 cfg.service.vehicle, cfg.service.transport, cfg.service.state_dir)
+                 cfg.service.vehicle, transport, cfg.service.state_dir)
         notify.ready(f"serving {cfg.service.vehicle}")
         service.run(args.duration)
     finally:
