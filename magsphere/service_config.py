@@ -362,6 +362,8 @@ class FleetSection:
             raise ConfigError(f"fleet.join_timeout_s: must be in (0, 60] s, got "
                               f"{self.join_timeout_s!r}")
 
+
+@dataclass(frozen=True)
 class Ros2Section:
     """``[ros2]``: the service as a ROS 2 node on rmw_zenoh's wire protocol (docs/ros2.md).
 
