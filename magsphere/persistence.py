@@ -18,6 +18,7 @@ import tempfile
 import time
 from typing import Any
 
+from magsphere import vehicle_id
 from magsphere.online.record import (
     MAX_RECORD_CHARS,
     RecordError,
@@ -67,6 +68,12 @@ def write_text_atomic(path: str, text: str, *, durable: bool = True) -> None:
         except OSError:
             pass
         raise
+
+
+def calibration_path(state_dir: str, vehicle: str) -> str:
+    """Where a vehicle's record lives: ``STATE_DIR/<vehicle_id.state_file_name(vehicle)>``
+    (the file its pipeline reads and writes)."""
+    return os.path.join(state_dir, vehicle_id.state_file_name(vehicle))
 
 
 def _finite_or_none(value: Any) -> Any:

@@ -35,6 +35,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--encoding", choices=ENCODINGS, help="of everything published")
     p.add_argument("--field-strength", type=float, metavar="F",
                    help="expected |field| after correction (unit from the config, default uT)")
+    p.add_argument("--shard", action="store_true",
+                   help="with --vehicle '*': share the vehicles with the other live instances "
+                        "([fleet] shard = true)")
+    p.add_argument("--instance-id", metavar="ID",
+                   help="this instance's id in a sharded fleet ([fleet] instance_id); keep it "
+                        "across restarts so the instance takes back the same vehicles")
     p.add_argument("--ros2", action="store_true", default=None,
                    help="be a ROS 2 node on rmw_zenoh's wire protocol ([ros2] of the config; "
                         "docs/ros2.md)")
@@ -52,6 +58,7 @@ def main(args: argparse.Namespace) -> int:
         cfg = apply_flags(load_service_config(args.config), vehicle=args.vehicle,
                           listen=args.listen, connect=args.connect, state_dir=args.state_dir,
                           encoding=args.encoding, field_strength=args.field_strength,
+                          shard=args.shard, instance_id=args.instance_id,
                           ros2=args.ros2)
     except (ConfigError, ValueError) as exc:
         sys.stderr.write(f"magsphere run: {exc}\n")

@@ -133,6 +133,12 @@ class Service:
         self._latency_ns = np.zeros(LATENCY_WINDOW, dtype=np.int64)
         self._latency_n = 0
         self._round_totals: dict[str, Any] | None = None  # of the current status round
+        #: Called on the processing thread at every periodic() (a sharded fleet's
+        #: handovers, magsphere/shard.py); exceptions are logged, never raised.
+        self.housekeeping: list[Callable[[], None]] = []
+        #: When set, a pipeline is created only for the vehicles it admits (a sharded
+        #: fleet: not for a vehicle just handed over whose frames were still queued).
+        self.admit: Callable[[str], bool] | None = None
 
     # -------------------------------------------------------------- intake
     def submit(self, frame: Frame) -> None:
@@ -167,7 +173,8 @@ class Service:
         p = self.vehicles.get(vehicle_id)
         if p is not None:
             return p
-        if len(self.vehicles) >= self.cfg.service.max_vehicles:
+        if len(self.vehicles) >= self.cfg.service.max_vehicles or (
+                self.admit is not None and not self.admit(vehicle_id)):
             return None
         svc = self.cfg.service
         settings = VehicleSettings(
@@ -188,6 +195,19 @@ class Service:
         self._announce(vehicle_id, p)
         return p
 
+    def forget(self, vehicle_id: str) -> bool:
+        """Stop serving a vehicle (processing thread only): the raw samples it holds
+        are answered, its calibration persisted and its pipeline dropped; a later
+        frame creates it anew, from the state folder. False if it had none."""
+        p = self.vehicles.pop(vehicle_id, None)
+        if self._holding.pop(vehicle_id, None) is not None and p is not None:
+            self._answer_all(vehicle_id, p, p.release_due(math.inf))
+        if p is None:
+            return False
+        p.persist_if_due()
+        log.info("vehicle %s: pipeline dropped", vehicle_id)
+        return True
+
     def process(self, f: Frame) -> HeadingOutput | None:
         """Handle one frame; bad frames are counted and dropped, never raised.
 
@@ -206,7 +226,8 @@ class Service:
         try:
             p = self.vehicles.get(f.vehicle) or self.vehicle(f.vehicle)
             if p is None:
-                self._dropped("too_many_vehicles")
+                self._dropped("vehicle_not_served" if self.admit is not None and not
+                              self.admit(f.vehicle) else "too_many_vehicles")
                 return None
             arrived = f.received_ns * 1e-9 if f.received_ns else self.clock()
             out = self._route(p, f.vehicle, sample, arrived)
@@ -361,6 +382,8 @@ class Service:
         """
         if self.heartbeat is not None:
             self.heartbeat()
+        for fn in self.housekeeping:
+            _safe(fn)
         now = self.clock()
         if now - self._last_status >= self.cfg.service.status_period_s:
             self._last_status = now
