@@ -172,6 +172,39 @@ def write_dataflash(path, t, logged, ofs, mot, accel, gyro, params) -> None:
     pathlib.Path(path).write_bytes(bytes(out))
 
 
+def _plain_dataflash(path, rec, params=None) -> None:
+    n = len(rec)
+    write_dataflash(path, 10.0 + np.arange(n) * 0.02, np.asarray(rec.raw) * 10.0,
+                    np.zeros(3, dtype=int), np.zeros((n, 3), dtype=int),
+                    np.asarray(rec.accel), np.zeros((n, 3)), params or {})
+
+
+def test_ardupilot_corrupt_fmt_records_end_in_a_note_not_a_hang(rec, tmp_path):
+    """An FMT of length 0 (a reader that never advances) and one whose length does
+    not match its layout are refused; the records before them still give the fit."""
+    log = tmp_path / "corrupt.bin"
+    _plain_dataflash(log, rec)
+    tail = (_df_fmt(202, "BAD", "Q", "TimeUS", 0) + b"\xa3\x95\xca" + bytes(40)
+            + _df_fmt(203, "BAD2", "Q", "TimeUS", 5) + b"\xa3\x95\xcb" + bytes(8))
+    log.write_bytes(log.read_bytes() + tail)
+    r = subprocess.run([sys.executable, "-m", "magsphere", "fit", str(log),
+                        "--field-strength", "50"], capture_output=True, text=True, timeout=120)
+    assert "Traceback" not in r.stderr, r.stderr
+    assert r.returncode == 0, r.stderr
+    assert "FMT record for type 202 refused" in r.stderr
+    assert "FMT record for type 203 refused" in r.stderr
+
+
+def test_ardupilot_singular_logged_correction_is_one_line(capsys, rec, tmp_path):
+    log = tmp_path / "singular.bin"
+    _plain_dataflash(log, rec, {"COMPASS_DIA_X": 1.0, "COMPASS_DIA_Y": 1.0,
+                                "COMPASS_DIA_Z": 1.0, "COMPASS_ODI_X": 1.0,
+                                "COMPASS_ODI_Y": 1.0, "COMPASS_ODI_Z": 1.0})
+    assert main(["fit", str(log)]) == 2
+    err = capsys.readouterr().err
+    assert "singular matrix" in err and "Traceback" not in err
+
+
 def test_ardupilot_bin_undoes_arducopter_correction_and_gives_the_csv_record(capsys, rec,
                                                                                tmp_path):
     n = len(rec)

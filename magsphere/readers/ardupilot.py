@@ -27,6 +27,7 @@ indexes every record's offset in Python lists when it opens a file.
 
 from __future__ import annotations
 
+import math
 import os
 import struct
 from collections.abc import Iterator
@@ -129,9 +130,17 @@ def records(fh, wanted: set[str], stats: LogStats) -> Iterator[tuple[str, dict]]
         if fmt.type == _FMT_TYPE:
             t, length, name, form, cols = (_value(v) for v in struct.unpack(fmt.msg_struct, body))
             try:
-                formats[t] = DFReader.DFFormat(t, name, length, form, cols)
+                f = DFReader.DFFormat(t, name, length, form, cols)
+                # a record must be as long as its layout says: a corrupt FMT with a
+                # length of 0 would never advance the reader
+                ok = length == 3 + struct.calcsize(f.msg_struct)
             except Exception:  # an unknown format character: that type is not readable
+                ok = False
+            if ok:
+                formats[t] = f
+            else:
                 formats.pop(t, None)
+                stats.notes.append(f"FMT record for type {t} refused (corrupt layout)")
             continue
         if fmt.name not in wanted:
             continue
@@ -183,7 +192,15 @@ def read(path: str, stats: LogStats, opts: ReadOptions) -> Iterator[LogChunk]:
             if now != key:  # the correction parameters changed: recompute its inverse
                 key = now
                 d, scale = correction_matrix(params, inst)
-                d_inv = np.linalg.inv(d)
+                try:
+                    d_inv = np.linalg.inv(d)
+                except np.linalg.LinAlgError:
+                    raise LogFormatError(
+                        f"{path}: the logged COMPASS_DIA/ODI parameters of compass {inst} "
+                        "make a singular matrix: the raw field cannot be recovered") from None
+                if not (math.isfinite(scale) and scale > 0):
+                    raise LogFormatError(f"{path}: the logged COMPASS_SCALE of compass {inst} "
+                                         f"is {scale!r}: the raw field cannot be recovered")
             t = m["TimeUS"] * 1e-6
             logged = np.array([m["MagX"], m["MagY"], m["MagZ"]], dtype=float)
             mot = np.array([m.get("MOX", 0.0), m.get("MOY", 0.0), m.get("MOZ", 0.0)], dtype=float)
