@@ -147,6 +147,34 @@ def test_candump_log_gives_the_csv_record(capsys, rec, tmp_path):
     np.testing.assert_allclose(x["heading_deg"], y["heading_deg"], atol=1e-6, equal_nan=True)
 
 
+def test_ros2_bag_corrupt_message_is_counted_and_skipped(capsys, rec, tmp_path):
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    mf = ts.types["sensor_msgs/msg/MagneticField"]
+    hdr, stamp = ts.types["std_msgs/msg/Header"], ts.types["builtin_interfaces/msg/Time"]
+    vec = ts.types["geometry_msgs/msg/Vector3"]
+    raw = np.asarray(rec.raw)
+    bag = tmp_path / "drive"
+    with Writer(bag, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        c = w.add_connection("/imu/mag", mf.__msgtype__, typestore=ts)
+        for i in range(len(raw)):
+            ns = 10**9 + i * 20_000_000
+            if i in (100, 700):  # two messages whose CDR is garbage
+                w.write(c, ns, b"\x00\x01\x00\x00\xff")
+                continue
+            h = hdr(stamp=stamp(sec=ns // 10**9, nanosec=ns % 10**9), frame_id="imu")
+            v = raw[i] * 1e-6
+            f = mf(header=h, magnetic_field=vec(x=v[0], y=-v[1], z=-v[2]),
+                   magnetic_field_covariance=np.zeros(9))
+            w.write(c, ns, ts.serialize_cdr(f, mf.__msgtype__))
+    code, record, err = fit(capsys, bag / "drive.mcap", "--field-strength", F)
+    assert code == 0, err
+    assert "Traceback" not in err and "bad_message" in err
+    assert record["quality"]["samples"] <= len(raw) - 2
+
+
 # ------------------------------------------------------------------ ArduPilot
 def _df_fmt(type_id: int, name: str, fmt: str, cols: str, length: int) -> bytes:
     return b"\xa3\x95\x80" + struct.pack("<BB4s16s64s", type_id, length, name.encode(),

@@ -97,10 +97,23 @@ def read(path: str, stats: LogStats, opts: ReadOptions) -> Iterator[LogChunk]:
         acc, gyr = Hold(), Hold()
         out = ChunkBuilder(stats, accel=bool(imus), gyro=bool(imus))
         mag_ids = {id(c) for c in mags}
-        for conn, bag_ns, raw in reader.messages(connections=mags + imus):
+        messages = reader.messages(connections=mags + imus)
+        reasons = stats.skipped_by_reason
+        while True:
+            try:
+                conn, bag_ns, raw = next(messages)
+            except StopIteration:
+                break
+            except Exception as exc:  # rosbags raises its own types for a corrupt bag
+                raise LogFormatError(f"{path}: unreadable bag after message "
+                                     f"{stats.position}: {exc}") from None
             stats.position += 1
-            msg = reader.deserialize(raw, conn.msgtype)
-            t = _stamp(msg, bag_ns)
+            try:
+                msg = reader.deserialize(raw, conn.msgtype)
+                t = _stamp(msg, bag_ns)
+            except Exception:  # a corrupt message: counted and skipped, never used
+                reasons["bad_message"] = reasons.get("bad_message", 0) + 1
+                continue
             if id(conn) in mag_ids:
                 chunk = out.add(t, _flu_to_frd(msg.magnetic_field), acc.at(t), gyr.at(t))
                 if chunk is not None:
