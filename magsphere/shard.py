@@ -33,6 +33,7 @@ import threading
 import time
 from collections.abc import Callable
 
+from magsphere import vehicle_id
 from magsphere.ownership import Ownership
 from magsphere.replica import RecordReplica
 from magsphere.service import Service
@@ -95,7 +96,9 @@ class FleetShard:
             else:
                 self._live.discard(inst)
             live = set(self._live)
-        changes = self.ownership.set_members(live)
+            # under the lock: the watcher thread and join() both call this, and an
+            # older set must never be applied after a newer one
+            changes = self.ownership.set_members(live)
         if changes or not alive:
             log.info("fleet: instance %s %s; %d instances live, %d vehicles change owner",
                      inst, "joined" if alive else "left", len(live) + 1, len(changes))
@@ -111,7 +114,7 @@ class FleetShard:
         fetched = 0
         for key, payload, _enc in self.link.get(f"{self._records_key}/*", timeout):
             vid = key[len(self._records_key) + 1:]
-            if vid and "/" not in vid:
+            if vehicle_id.is_valid(vid):
                 fetched += 1
                 self.replica.offer(vid, payload)
         self.replica.flush()  # on disk before any pipeline loads it
@@ -131,7 +134,7 @@ class FleetShard:
 
     def _on_record(self, key: str, payload: bytes, encoding, attachment) -> None:
         vid = vehicle_from_key(key, self.cfg.zenoh.keys.calibration)
-        if vid is not None:
+        if vid is not None and vehicle_id.is_valid(vid):
             self.replica.offer(vid, payload)
 
     # --------------------------------------------------------------- frames
@@ -147,7 +150,9 @@ class FleetShard:
                 if len(vehicles) >= KEY_CACHE_MAX:
                     vehicles.clear()
                 vehicles[key] = vid
-            return vid is None or serves(vid)  # a bad key is the frontend's to count
+            # a bad key or id is the frontend's to count (bad_vehicle_id), before any
+            # ownership state is kept for it
+            return vid is None or not vehicle_id.is_valid(vid) or serves(vid)
 
         return accept
 
@@ -158,9 +163,13 @@ class FleetShard:
     # ----------------------------------------------------- processing thread
     def tick(self) -> None:
         """Drop the vehicles whose handover window is over (processing thread)."""
-        for vid in self.ownership.due():
-            self.service.forget(vid)
-            self._forget_outputs(vid)
+        for vid in self.ownership.due():  # each one once: a failure must not skip the rest
+            try:
+                self.service.forget(vid)
+                self._forget_outputs(vid)
+            except Exception:
+                log.exception("fleet: handing over vehicle %s failed", vid)
+                continue
             log.info("fleet: vehicle %s handed over", vid)
 
     def status(self) -> dict:

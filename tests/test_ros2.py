@@ -435,3 +435,13 @@ def test_p2p_bad_messages_counted_and_dropped_while_good_ones_flow(tmp_path):
     assert int(d["dropped.bad_mag_frame:no_attachment"]) == bad["att"]
     assert int(d["received"]) == good_n + sum(bad.values())
     assert d["state"] in ("collecting", "converging") and d["heading_reference"] == "magnetic"
+
+
+def test_heading_covariance_never_claims_an_exact_yaw():
+    """A known sigma gives its variance; an unknown one is 'not estimated' (a large
+    variance), never 0, which a fusion stack would read as an exact heading."""
+    c = np.reshape(ros2.heading_orientation_covariance(2.0), (3, 3))
+    assert c[2, 2] == pytest.approx(np.radians(2.0) ** 2)
+    unknown = np.reshape(ros2.heading_orientation_covariance(None), (3, 3))
+    assert unknown[2, 2] == ros2.VARIANCE_NOT_ESTIMATED_RAD2
+    assert unknown[0, 0] == unknown[1, 1] == ros2.VARIANCE_NOT_ESTIMATED_RAD2

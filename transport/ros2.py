@@ -521,8 +521,11 @@ def yaw_from_quaternion(q) -> float:
 
 def heading_orientation_covariance(uncertainty_deg: float | None) -> tuple[float, ...]:
     """Row-major covariance (rad^2) of the heading message's orientation: roll and
-    pitch not estimated, yaw variance from the heading's 1-sigma (0 = unknown)."""
-    yaw_var = 0.0 if uncertainty_deg is None else math.radians(uncertainty_deg) ** 2
+    pitch not estimated, yaw variance from the heading's 1-sigma. An unknown sigma is
+    published as not estimated too: a variance of 0 would tell a fusion stack the
+    heading is exact."""
+    yaw_var = (VARIANCE_NOT_ESTIMATED_RAD2 if uncertainty_deg is None
+               else math.radians(uncertainty_deg) ** 2)
     c = np.zeros((3, 3))
     c[0, 0] = c[1, 1] = VARIANCE_NOT_ESTIMATED_RAD2
     c[2, 2] = yaw_var
