@@ -11,6 +11,7 @@ import math
 import numpy as np
 
 from magsphere.csvlog import LogFormatError
+from magsphere.online.types import STANDARD_GRAVITY
 
 __all__ = [
     "ACCEL_G_BAND",
@@ -32,7 +33,7 @@ _ALIASES = {"µT": "uT", "μT": "uT", "tesla": "T", "gauss": "G", "Gs": "G", "Ga
             "mGauss": "mG", "mgauss": "mG", "milligauss": "mG"}
 
 #: Standard gravity (m/s^2): an accelerometer logged in g is multiplied by it.
-G0_M_S2 = 9.80665
+G0_M_S2 = STANDARD_GRAVITY  # m/s^2 per g
 #: Accelerometer units ``--accel-units`` takes (m/s^2 per unit).
 ACCEL_UNITS = {"m/s2": 1.0, "g": G0_M_S2}
 #: Median |a| of the first block of samples (about the gravity at rest; motion
