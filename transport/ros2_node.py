@@ -21,7 +21,7 @@ from typing import Any
 
 import zenoh
 from magsphere.transport import ros2
-from magsphere.transport.zenoh_io import TransportError, ZenohLink
+from magsphere.transport.zenoh_io import Publisher, TransportError, ZenohLink
 
 log = logging.getLogger(__name__)
 
@@ -34,40 +34,30 @@ DropCallback = Callable[[ros2.DropReason, str], None]
 class Ros2Publisher:
     """One ROS 2 publisher: a Zenoh publisher on the topic's key plus its token."""
 
-    def __init__(self, pub: Any, endpoint: ros2.Endpoint) -> None:
+    def __init__(self, pub: Publisher, endpoint: ros2.Endpoint) -> None:
         self._pub = pub
         self.endpoint = endpoint
         self.key = endpoint.key()
         self.gid = endpoint.gid()
         self._seq = itertools.count(1)
         self._lock = threading.Lock()
-        self.puts = 0
+
+    @property
+    def puts(self) -> int:
+        return self._pub.puts
 
     def put(self, payload: bytes) -> None:
         """Publish one CDR payload with its attachment (source time: the system clock)."""
         with self._lock:
             seq = next(self._seq)
-        att = ros2.Attachment(seq, time.time_ns(), self.gid).encode()
-        try:
-            self._pub.put(payload, attachment=att)
-        except zenoh.ZError as exc:
-            raise TransportError(f"put on {self.key!r} failed: {exc}") from exc
-        self.puts += 1
+        self._pub.put(payload, attachment=ros2.Attachment(seq, time.time_ns(), self.gid).encode())
 
     @property
     def matching(self) -> bool:
-        try:
-            return bool(self._pub.matching_status.matching)
-        except zenoh.ZError:
-            return False
+        return self._pub.matching
 
     def wait_matching(self, timeout_s: float) -> bool:
-        deadline = time.monotonic() + timeout_s
-        while not self.matching:
-            if time.monotonic() >= deadline:
-                return False
-            time.sleep(0.002)
-        return True
+        return self._pub.wait_matching(timeout_s)
 
 
 class Ros2Node:
@@ -107,7 +97,7 @@ class Ros2Node:
                 **qos.zenoh_options())
         except zenoh.ZError as exc:
             raise TransportError(f"cannot declare the ROS 2 publisher on {topic}: {exc}") from exc
-        p = Ros2Publisher(pub, ep)
+        p = Ros2Publisher(Publisher(self.link, pub, ep.key(), ros2.ENCODING), ep)
         self.publishers.append(p)
         self._tokens.append(self.link.declare_liveliness(ep.token()))
         return p
