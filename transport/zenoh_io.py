@@ -853,6 +853,10 @@ class ZenohLink:
                 if n <= _LOG_FIRST:
                     log.exception("replying to a query on %s failed", key)
 
+        return self._declare_queryable(key, on_query)
+
+    def _declare_queryable(self, key: str, on_query: Callable[[Any], None]) -> Any:
+        """Declare ``on_query`` on ``key``; undeclared with the link."""
         try:
             q = self.session.declare_queryable(key, on_query)
         except zenoh.ZError as exc:
@@ -962,12 +966,7 @@ class ZenohLink:
                 if n <= _LOG_FIRST:
                     log.exception("query handler for %s raised", key)
 
-        try:
-            q = self.session.declare_queryable(key, on_query)
-        except zenoh.ZError as exc:
-            raise TransportError(f"cannot declare queryable on {key!r}: {exc}") from exc
-        self._entities.append(q)
-        return q
+        return self._declare_queryable(key, on_query)
 
     def liveliness_alive(self, key_expr: str, timeout_s: float) -> list[str]:
         """Sorted keys of the liveliness tokens alive under ``key_expr``."""
