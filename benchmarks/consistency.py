@@ -78,6 +78,16 @@ BROAD_TRIALS = {
     "30_disturbed_stationary_magnet_C": (43.7, 1.81, 1.22, 7.39, 2.56),
     "33_disturbed_attached_magnet_2cm": (44.3, 5.12, 4.73, 8.39, 5.29),
 }
+#: 1-sigma heading error of BROAD's published calibration, deg: SOURCE.md's
+#: "sphere-fit centres within about 2 uT" taken as a 2-sigma offset bound, across
+#: the horizontal field (F cos 69.4 deg, about 15.5 uT, the dip measured on the
+#: trials): atan(1 / 15.5) = 3.7 deg.
+BROAD_HEADING_SIGMA_DEG = math.degrees(math.atan2(1.0, 15.5))
+#: The stage's settings for the BROAD IMU: its magnetometer lags the gyro by 3
+#: samples (10.5 ms at 285.714 Hz), found from the recordings alone (the lag that
+#: best matches the change of the field with -w x m; it is 2-3 samples on each
+#: trial), and the timing left after that is taken as 2 ms (1 sigma).
+BROAD_STAGE = OutputStageConfig(mag_delay_s=3.0 / 285.714, mag_timing_sigma_s=0.002)
 #: The simulated gyro (``sim.gyro_signal``): a MEMS gyro after turn-on calibration.
 GYRO_BIAS_RAD_S = 0.01
 GYRO_NOISE_RAD_S = 0.002
@@ -385,14 +395,14 @@ def broad_heading_error(r_est: Rotation, r_true: Rotation) -> np.ndarray:
 def broad_calibration(field_ut: float) -> Calibration:
     """BROAD's own calibration (its field is published calibrated): identity, F given.
 
-    The heading uncertainty it is stated with (1 deg) is this benchmark's choice,
-    from SOURCE.md's "sphere-fit centres within about 2 uT" over a horizontal
-    field of about 16 uT, taken as a 2-sigma bound; the alignment is the identity
-    with 0.5 deg per axis.
+    The heading uncertainty it is stated with is ``BROAD_HEADING_SIGMA_DEG``
+    (3.7 deg; it was 1 deg, which is atan(2 uT / 16 uT) / 7 rather than the
+    stated 2-sigma bound's / 2); the alignment is the identity with 0.5 deg per axis.
     """
     return Calibration(np.zeros(3), np.eye(3), field_ut, "uT", "symmetric",
                        SeedModel(1.0, 1.0, 1.0, 0.0, 0.0, 0.0),
-                       FitQuality(1000, 1.0, 0.01, 1.0, True), heading_uncertainty_deg=1.0,
+                       FitQuality(1000, 1.0, 0.01, 1.0, True),
+                       heading_uncertainty_deg=BROAD_HEADING_SIGMA_DEG,
                        alignment=np.eye(3),
                        extra={"alignment": {"sigma_deg": [0.5, 0.5, 0.5], "dip_deg": None}})
 
@@ -422,7 +432,7 @@ def broad_table(limit: int | None) -> str | None:
                 ("online, cold", None, None),
                 ("online, warm from BROAD's", broad_calibration(field), None)):
             out, _, _, fus = run_stage(d["t"][:n], raw, acc, gyr, field_strength=field,
-                                       config=OutputStageConfig(), with_fusion=True,
+                                       config=BROAD_STAGE, with_fusion=True,
                                        initial=initial, fixed=fixed)
             has = np.array([o.heading_deg is not None for o in out])
             est = np.array([[o.heading_deg or 0.0, o.pitch_deg, o.roll_deg] for o in out])

@@ -128,6 +128,8 @@ class AttitudeFilter:
         self.rotation = np.eye(3)
         self.bias = np.zeros(3)
         self.initialised = False
+        #: body-frame rotation of the last :meth:`predict` (the gyro step alone)
+        self.last_step = np.eye(3)
         self._a_w = np.array([0.0, 0.0, -GRAVITY_M_S2])
         self._eye3 = np.eye(3)
         self._f = np.eye(6)  # reused transition and noise matrices (hot path)
@@ -162,6 +164,7 @@ class AttitudeFilter:
     def predict(self, gyro_rad_s: np.ndarray, dt_s: float) -> None:
         """Integrate one body-rate sample (rad/s, FRD) over dt_s seconds."""
         if dt_s <= 0.0:
+            self.last_step = self._eye3
             return
         cfg = self.config
         w = np.asarray(gyro_rad_s, dtype=float) - self.bias
@@ -175,7 +178,9 @@ class AttitudeFilter:
         q[0, 0] = q[1, 1] = q[2, 2] = qa
         q[3, 3] = q[4, 4] = q[5, 5] = qb
         self._kf.predict(F=f, Q=q)
-        r = r @ _exp_so3(w * dt_s)
+        step = _exp_so3(w * dt_s)
+        self.last_step = step
+        r = r @ step
         # re-orthonormalise (cheap polar step) so rounding never builds up
         self.rotation = 1.5 * r - 0.5 * r @ r.T @ r
 
@@ -203,19 +208,43 @@ class AttitudeFilter:
         self._update(z.reshape(3, 1), h, rm)
         return True
 
-    def heading_innovation(self, field_body: np.ndarray) -> tuple[float, np.ndarray]:
+    def heading_innovation(self, field_body: np.ndarray,
+                           rotation: np.ndarray | None = None) -> tuple[float, np.ndarray]:
         """(azimuth of the field in the world (rad), its H row (1, 6)) at the nominal attitude.
 
         The azimuth is 0 when the nominal heading is right; it is minus the heading
-        error of the nominal attitude.
+        error of the nominal attitude. rotation: the nominal attitude of a moment
+        shortly before (a magnetometer that lags the gyro), whose world-frame error
+        is taken as the current one; None: the current attitude.
         """
-        v = self.rotation @ np.asarray(field_body, dtype=float)
+        r = self.rotation if rotation is None else rotation
+        v = r @ np.asarray(field_body, dtype=float)
         hh = v[0] * v[0] + v[1] * v[1]
         phi = math.atan2(v[1], v[0])
         dphi_dv = np.array([-v[1], v[0], 0.0]) / max(hh, 1e-300)
         h = np.zeros((1, 6))
         h[0, 0:3] = dphi_dv @ skew(v)
         return phi, h
+
+    def dip_innovation(self, field_body: np.ndarray, dip_rad: float,
+                       rotation: np.ndarray | None = None) -> tuple[float, np.ndarray]:
+        """(dip of the field in the world minus ``dip_rad`` (rad), its H row (1, 6)).
+
+        The field's dip against a known inclination sees the tilt about the
+        horizontal axis across magnetic north, which the azimuth does not; with a
+        steep field a small tilt error turns the azimuth by tan(dip) times as much.
+        rotation: as in :meth:`heading_innovation`.
+        """
+        r = self.rotation if rotation is None else rotation
+        v = r @ np.asarray(field_body, dtype=float)
+        n2 = float(v @ v)
+        n = math.sqrt(max(n2, 1e-300))
+        s = max(-1.0, min(1.0, float(v[2]) / n))
+        c = max(math.sqrt(1.0 - s * s), 1e-9)
+        ddip_dv = (np.array([0.0, 0.0, 1.0]) - v * (float(v[2]) / max(n2, 1e-300))) / (n * c)
+        h = np.zeros((1, 6))
+        h[0, 0:3] = ddip_dv @ skew(v)
+        return math.asin(s) - dip_rad, h
 
     def heading_variance_of(self, h: np.ndarray) -> float:
         """Prior variance (rad^2) of the measurement with row h: H P H^T."""

@@ -31,11 +31,12 @@ from __future__ import annotations
 
 import enum
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
 
-from .attitude import GRAVITY_M_S2, AttitudeConfig, AttitudeFilter
+from .attitude import GRAVITY_M_S2, AttitudeConfig, AttitudeFilter, euler_zyx_rad
 from .types import Calibration
 from .uncertainty import (
     CalibrationSpread,
@@ -162,6 +163,32 @@ class OutputStageConfig:
     #: The filter coasts at most this long, s; then it takes the magnetometer again
     #: (a "disturbance" that lasts is a changed field or a filter that went wrong).
     max_coast_s: float = 20.0
+    #: The calibration's (and alignment's) heading error is not white: it is a
+    #: function of the attitude, the same for every sample until the sensor has
+    #: turned by about this angle, deg. The filter takes it as white noise with
+    #: the same low-frequency power (variance x correlation time), so it averages
+    #: it over the attitudes it sees instead of following it sample by sample.
+    mag_error_correlation_deg: float = 60.0
+    #: ... and the correlation time is at most this, s (at rest) ...
+    mag_error_correlation_max_s: float = 5.0
+    #: ... and at least this, s, however fast the turn: a disturbance from
+    #: the surroundings stays while the sensor is near it, whatever its attitude.
+    mag_error_correlation_min_s: float = 3.0
+    #: 1-sigma timing error between the magnetometer and gyro samples, s: turning at
+    #: |w| rad/s it turns the field by |w| times this (a MEMS magnetometer's own
+    #: output filter and sampling skew: a few ms).
+    mag_timing_sigma_s: float = 0.005
+    #: After ``max_coast_s`` of coasting, the magnetometer heading is taken again
+    #: only once the field has passed the magnitude and dip checks for this long, s.
+    coast_reset_consistent_s: float = 2.0
+    #: The magnetometer's delay behind the gyro, s (its output filter and read-out):
+    #: each field sample is compared with the attitude this long before. 0: none.
+    #: It can be found from the recording alone: the lag that best matches the
+    #: change of the field with -w x m (the BROAD IMU: 3 samples, 10.5 ms).
+    mag_delay_s: float = 0.0
+    #: With a gyro, fuse the field's dip against the reference inclination too
+    #: (it corrects the tilt across the field; see ``AttitudeFilter.dip_innovation``).
+    fuse_dip: bool = True
 
     def __post_init__(self) -> None:
         for name in ("level_tilt_sigma_deg", "accel_noise_m_s2", "accel_gravity_gate_m_s2",
@@ -169,11 +196,13 @@ class OutputStageConfig:
                      "magnitude_gate_floor_rel", "dip_gate_sigmas", "dip_gate_floor_deg",
                      "innovation_gate_sigmas", "max_coast_s", "restricted_soft_iron_sigma_rel",
                      "gyro_magnitude_floor_rel", "gyro_dip_floor_deg", "accel_gate_nees",
-                     "accel_lever_arm_m"):
+                     "accel_lever_arm_m", "mag_error_correlation_deg",
+                     "mag_error_correlation_max_s", "coast_reset_consistent_s"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"output.{name}: must be a positive number, got {v!r}")
         for name in ("accel_dynamic_factor", "accel_jerk_factor", "disturbance_inflation",
+                     "mag_timing_sigma_s", "mag_error_correlation_min_s", "mag_delay_s",
                      "accel_noise_sigmas"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
@@ -226,6 +255,10 @@ class HeadingEstimate:
             object.__setattr__(self, "field_covariance", c)
 
 
+#: Recent samples kept for ``mag_delay_s`` (at 1 kHz: 64 ms of delay at most).
+_PAST_SAMPLES = 64
+
+
 def _deg(rad: float) -> float:
     return rad * (180.0 / math.pi)
 
@@ -256,6 +289,9 @@ class HeadingOutputStage:
         self._dip_sum = 0.0
         self._dip_n = 0
         self._coast_since: float | None = None
+        self._field_ok_since: float | None = None
+        #: (t_s, gyro step) of the recent samples, for a lagging magnetometer
+        self._past: deque[tuple[float, np.ndarray]] = deque(maxlen=_PAST_SAMPLES)
         self._new_calibration = False
         self._last_gyro: np.ndarray | None = None
         self.n_disturbed = 0
@@ -403,30 +439,59 @@ class HeadingOutputStage:
                 sig = math.sqrt(cfg.accel_noise_m_s2**2 + a_h * a_h + a_rot * a_rot
                                 + (cfg.accel_jerk_factor * jerk) ** 2)
                 filt.update_accel(f, sig, cfg.accel_gate_nees)
-        heading, pitch, roll = filt.euler()
-        r = filt.rotation
+        if cfg.mag_delay_s > 0.0:
+            self._past.append((t_s, filt.last_step))
+        r = self._delayed_rotation(t_s)
+        heading, pitch, roll = euler_zyx_rad(r)
         down = r[2, :]  # world z (down) in body axes
         p = filt.covariance
         tilt_var = 0.5 * float(p[0, 0] + p[1, 1])
         _, g_m, _, _, h_h = heading_gradient(m, roll, pitch)
         var_white = sigma_n**2 * float(g_m @ g_m)
+        # a magnetometer sampled a little apart from the gyro sees the field of a
+        # slightly different attitude: |w| times the timing error, rad
+        w_b = np.asarray(gyro_rad_s, dtype=float) - filt.bias
+        var_white += float(w_b @ w_b) * cfg.mag_timing_sigma_s**2
         reason, excess = self._check(m, down, sigma_n, s_sys, f_strength, math.sqrt(tilt_var),
                                      gyro=True)
+        if reason is DisturbanceReason.NONE:
+            if self._field_ok_since is None:
+                self._field_ok_since = t_s
+        else:
+            self._field_ok_since = None
         # magnetometer heading: innovation check against the gyro-propagated heading
-        phi, h = filt.heading_innovation(m)
+        phi, h = filt.heading_innovation(m, r)
         var_sys = float(g_m @ s_sys @ g_m)
         s_innov = filt.heading_variance_of(h) + var_white + var_sys
         if reason is DisturbanceReason.NONE and self._new_calibration:
-            psi_m = heading_gradient(m, roll, pitch)[0]
+            psi_m = heading_gradient(m, roll, pitch)[0] + self._delay_turn(heading)
             filt.reset_heading(psi_m, math.sqrt(var_white + var_sys))
             self._new_calibration = False
-            phi, h = filt.heading_innovation(m)
+            r = self._delayed_rotation(t_s)
+            phi, h = filt.heading_innovation(m, r)
         elif reason is DisturbanceReason.NONE and abs(phi) > cfg.innovation_gate_sigmas * math.sqrt(
                 s_innov):
             reason = DisturbanceReason.INNOVATION
             excess = max(excess, abs(math.sin(phi)) * h_h)
         if reason is DisturbanceReason.NONE:
-            filt.update_heading(phi, h, math.sqrt(var_white))
+            # the calibration's error is averaged over the attitudes seen (see
+            # mag_error_correlation_deg); the alignment's is one rotation for every
+            # attitude, so it is not averaged: it is added to the published sigma
+            var_c = float(g_m @ s_cal @ g_m)
+            n_corr = self._correlation_samples(gyro_rad_s, dt)
+            filt.update_heading(phi, h, math.sqrt(var_white + var_c * n_corr))
+            dip_ref = self._reference_dip_deg()
+            if cfg.fuse_dip and dip_ref is not None:
+                # the dip holds the tilt across the field (the accelerometer rarely
+                # measures gravity alone under handheld motion); its noise: the
+                # field's white noise and calibration error across |m|, averaged alike
+                nm = float(np.linalg.norm(m))
+                var_dw = (sigma_n / nm) ** 2 + float(w_b @ w_b) * cfg.mag_timing_sigma_s**2
+                u = m / nm
+                var_dc = max(float(np.trace(s_cal)) - float(u @ s_cal @ u), 0.0) / (2.0 * nm * nm)
+                z_dip, h_dip = filt.dip_innovation(m, math.radians(dip_ref), self._delayed_rotation(
+                    t_s))
+                filt.update_heading(z_dip, h_dip, math.sqrt(var_dw + var_dc * n_corr))
             self._coast_since = None
             if f is not None:
                 self._learn_dip(m, down, abs(float(np.linalg.norm(f)) - GRAVITY_M_S2))
@@ -434,9 +499,14 @@ class HeadingOutputStage:
             self.n_disturbed += 1
             if self._coast_since is None:
                 self._coast_since = t_s
-            elif t_s - self._coast_since > cfg.max_coast_s:
-                # the "disturbance" has lasted too long: take the magnetometer again
-                psi_m = heading_gradient(m, roll, pitch)[0]
+            elif (t_s - self._coast_since > cfg.max_coast_s and self._field_ok_since is not None
+                  and t_s - self._field_ok_since >= cfg.coast_reset_consistent_s):
+                # the field has its reference magnitude and dip again for a while, yet
+                # the heading still disagrees: the filter went wrong (a disturbance
+                # the checks did not see bent it), so take the magnetometer again.
+                # While the field itself is off (a magnet attached), the filter
+                # keeps coasting however long that lasts, its sigma growing.
+                psi_m = heading_gradient(m, roll, pitch)[0] + self._delay_turn(heading)
                 filt.reset_heading(psi_m, math.sqrt(var_white + var_sys))
                 self._coast_since = None
                 self.n_coast_resets += 1
@@ -445,7 +515,7 @@ class HeadingOutputStage:
         var_filter = float(j @ filt.covariance[0:3, 0:3] @ j)
         var_cal = float(g_m @ s_cal @ g_m)
         var_al = float(g_m @ s_al @ g_m)
-        total = math.sqrt(var_filter + var_cal + var_al)
+        total = math.sqrt(var_filter + var_al)
         cov = s_sys + np.eye(3) * sigma_n**2
         if reason is not DisturbanceReason.NONE:
             cov = cov + np.eye(3) * excess**2
@@ -457,6 +527,39 @@ class HeadingOutputStage:
         )
 
     # ------------------------------------------------------------ helpers
+    def _delayed_rotation(self, t_s: float) -> np.ndarray:
+        """The filter's rotation ``mag_delay_s`` before t_s: the current one (with every
+        correction so far) turned back by the gyro steps in between."""
+        filt = self._filter
+        delay = self.config.mag_delay_s
+        if delay <= 0.0:
+            return filt.rotation
+        past = self._past
+        target = t_s - delay + 1e-9
+        r = filt.rotation
+        for t_k, step in reversed(past):
+            if t_k <= target:
+                break
+            r = r @ step.T
+        return r
+
+    def _delay_turn(self, delayed_heading: float) -> float:
+        """Heading turned (rad) from the delayed attitude to now, by the gyro."""
+        return _wrap_pi(self._filter.euler()[0] - delayed_heading)
+
+    def _correlation_samples(self, gyro_rad_s: np.ndarray, dt: float) -> float:
+        """How many consecutive samples share one calibration heading error (>= 1)."""
+        if dt <= 0.0:
+            return 1.0
+        cfg = self.config
+        w = np.asarray(gyro_rad_s, dtype=float) - self._filter.bias
+        rate = math.sqrt(float(w @ w))
+        tau = cfg.mag_error_correlation_max_s
+        corr = math.radians(cfg.mag_error_correlation_deg)
+        if rate * tau > corr:
+            tau = max(corr / rate, cfg.mag_error_correlation_min_s)
+        return max(tau / dt, 1.0)
+
     def _tilt(self, f: np.ndarray | None) -> tuple[float, float]:
         if f is None:
             return 0.0, 0.0
