@@ -29,6 +29,7 @@ from typing import Any, NamedTuple, Protocol
 import numpy as np
 
 from magsphere.estimator_thread import EstimatorThread
+from magsphere.frame_queue import FrameQueue, payload_bytes
 from magsphere.online.types import (
     AccelSample,
     Calibration,
@@ -105,10 +106,12 @@ class Service:
         #: Why no true heading is published (None when one is): see declination_and_reason.
         self.true_heading_reason: str | None = None
         self.vehicles: dict[str, VehiclePipeline] = {}
-        # SimpleQueue (C, no Condition objects: a put/get pair costs 0.1 us, not 1.3 us);
-        # the bound is kept by submit().
-        self.queue: queue.SimpleQueue[Frame] = queue.SimpleQueue()
-        self._queue_size = cfg.service.queue_size
+        # bounded in frames and in payload bytes (magsphere/frame_queue.py)
+        self.queue: FrameQueue[Frame] = FrameQueue(cfg.service.queue_size,
+                                                   cfg.service.queue_max_bytes)
+        #: Largest payload (bytes) queued; a larger one is dropped in submit, on the
+        #: transport thread, as bad_KIND_frame:too_large (the decoders' own limit).
+        self.max_frame_bytes = min(wire.MAX_PAYLOAD, cfg.service.queue_max_bytes)
         self.counters: Counter[str] = Counter()
         self.dropped: Counter[str] = Counter()
         self._lock = threading.Lock()
@@ -124,6 +127,10 @@ class Service:
         self._holding: dict[str, VehiclePipeline] = {}
         self._release_at = math.inf
         self._t_start = clock()
+        # rate_hz: frames received over the last status interval (periodic() marks
+        # the start of each: monotonic s, received then); None before the first ends
+        self._rate_mark = (self._t_start, 0)
+        self._rate_hz: float | None = None
         self.stop_event = threading.Event()
         #: Called from the processing loop at least every 50 ms (run.py: the systemd
         #: watchdog, magsphere.sdnotify): a stuck loop stops calling it.
@@ -142,17 +149,18 @@ class Service:
 
     # -------------------------------------------------------------- intake
     def submit(self, frame: Frame) -> None:
-        """Thread-safe: queue a frame; when full, drop the oldest (counted)."""
-        q = self.queue
+        """Thread-safe: queue a frame; when full (in frames or bytes), drop the
+        oldest (counted as queue_full). A payload over max_frame_bytes is counted
+        (bad_KIND_frame:too_large) and dropped here: it never takes queue memory."""
+        size = payload_bytes(frame.payload)
+        if size > self.max_frame_bytes:
+            self.drop(f"bad_{frame.kind}_frame:{wire.WireReason.TOO_LARGE.value}")
+            return
+        n = self.queue.put(frame, size)
         with self._lock:
             self.counters["received"] += 1
-            while q.qsize() >= self._queue_size:
-                try:
-                    q.get_nowait()
-                except queue.Empty:  # the main thread took it meanwhile
-                    break
-                self.dropped["queue_full"] += 1
-            q.put_nowait(frame)
+            if n:
+                self.dropped["queue_full"] += n
 
     def drop(self, reason: str, detail: str = "") -> None:
         """Count a frame dropped before it reached the queue (transport-level)."""
@@ -332,11 +340,15 @@ class Service:
             "dropped": dropped,
             "dropped_total": sum(dropped.values()),
             "queue_depth": self.queue.qsize(),
+            "queue_bytes": self.queue.nbytes,
             # raw samples that waited for their accelerometer sample (reorder_window_s),
             # those whose wait ran out, those used early (too many held), and those
             # waiting now
             **{k: totals[k] for k in _ALIGNMENT_KEYS},
-            "rate_hz": received / up if up > 0 else 0.0,
+            # frames/s received over the last status interval (a current rate: 0 one
+            # interval after the streams stop), since start before the first ends
+            "rate_hz": self._rate_hz if self._rate_hz is not None else (
+                received / up if up > 0 else 0.0),
             "true_heading_reason": self.true_heading_reason,
             # raw samples answered but not used for estimation (the estimator thread's
             # backlog was full), and those waiting for it now
@@ -387,6 +399,7 @@ class Service:
         now = self.clock()
         if now - self._last_status >= self.cfg.service.status_period_s:
             self._last_status = now
+            self._mark_rate(now)
             pending = set(self._status_round)  # left over from the last round (rare)
             self._status_round.extend(v for v in self.vehicles if v not in pending)
             total = self.status()
@@ -407,6 +420,15 @@ class Service:
                     _safe(sink.status, vid, st)
             if self.clock() >= deadline:
                 break
+
+    def _mark_rate(self, now: float) -> None:
+        """End a status interval: rate_hz becomes the frames received per second in it."""
+        with self._lock:
+            received = self.counters["received"]
+        t0, n0 = self._rate_mark
+        if now > t0:
+            self._rate_hz = (received - n0) / (now - t0)
+        self._rate_mark = (now, received)
 
     def start_estimator_thread(self) -> EstimatorThread:
         """Run the estimators' updates on their own thread from now on (see

@@ -26,6 +26,8 @@ from magsphere.online.heading_filter import HeadingFilterConfig
 from magsphere.settings import estimator_config_from_table, unknown_key
 
 ENCODINGS = ("json", "binary")
+#: Smallest service.queue_max_bytes: one frame of the largest payload decoded (wire.MAX_PAYLOAD).
+QUEUE_MIN_BYTES = 64 * 1024
 TRANSPORTS = ("zenoh", "can")
 
 
@@ -61,6 +63,11 @@ class ServiceSection:
     #: Bound of the queue between the transport threads and the estimator; when it
     #: is full the oldest frame is dropped (counted) and the newest kept.
     queue_size: int = 10_000
+    #: Bound (bytes of payload) of the same queue: the oldest frames are dropped
+    #: (``queue_full``) to keep the payloads queued under it. A payload larger than
+    #: this or than the decoders' 64 KiB is dropped before it is queued
+    #: (``bad_KIND_frame:too_large``). >= 65536.
+    queue_max_bytes: int = 16 * 1024 * 1024
     #: Most vehicles one process serves in fleet mode (more are counted, dropped).
     max_vehicles: int = 1000
     #: Fuse a gyro stream with the magnetic heading (Kalman filter, table [gyro]).
@@ -105,6 +112,9 @@ class ServiceSection:
         for name in ("queue_size", "max_vehicles", "estimator_backlog"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"service.{name}: must be >= 1, got {getattr(self, name)!r}")
+        if self.queue_max_bytes < QUEUE_MIN_BYTES:
+            raise ConfigError(f"service.queue_max_bytes: must be >= {QUEUE_MIN_BYTES} (one "
+                              f"largest frame), got {self.queue_max_bytes!r}")
         for name in ("mount", "imu_mount"):
             m = np.array(getattr(self, name), dtype=float)
             # entries of a rotation lie in [-1, 1]: checked first, so that a huge
