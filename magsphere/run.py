@@ -135,6 +135,9 @@ def main(args: argparse.Namespace) -> int:
         st = service.status()
         log.info("stopped: received %d, used %d, dropped %s", st["received"], st["used"],
                  st["dropped"])
+        if st["calibrations_lost"]:
+            log.error("stopped: %d calibration(s) could not be persisted and are lost (see "
+                      "above)", st["calibrations_lost"])
         if st["latency_p99_ms"] is not None:
             log.info("in-service latency of the last %d headings: p50 %.3f ms, p99 %.3f ms, "
                      "max %.3f ms", st["latency_samples"],

@@ -212,7 +212,8 @@ class Service:
             self._answer_all(vehicle_id, p, p.release_due(math.inf))
         if p is None:
             return False
-        p.persist_if_due()
+        if not p.persist_final():
+            self.counters["calibrations_lost"] += 1
         log.info("vehicle %s: pipeline dropped", vehicle_id)
         return True
 
@@ -337,6 +338,9 @@ class Service:
             "vehicles": len(self.vehicles),
             "received": received,
             "used": self.counters["used"],
+            # vehicles whose calibration could not be persisted when they were dropped
+            # (vehicle_idle_s) or at shutdown: each one logged as lost
+            "calibrations_lost": self.counters["calibrations_lost"],
             "dropped": dropped,
             "dropped_total": sum(dropped.values()),
             "queue_depth": self.queue.qsize(),
@@ -484,8 +488,9 @@ class Service:
             self.estimator_thread.stop()  # the samples it still holds are estimated first
         for p in self.vehicles.values():
             p.hand_over_imu()
-        for p in self.vehicles.values():
-            p.persist_if_due()
+        for p in self.vehicles.values():  # a calibration waiting for a retry: tried now
+            if not p.persist_final():
+                self.counters["calibrations_lost"] += 1
 
 
 def _safe(fn, *args) -> None:

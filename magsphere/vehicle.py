@@ -101,6 +101,8 @@ class VehicleCounters:
     # persistence
     persisted: int = 0        # calibration records written
     persist_failures: int = 0  # writes that failed (retried after PERSIST_RETRY_S)
+    persist_lost: int = 0     # calibrations never persisted: the last attempt (shutdown,
+    #                           the vehicle dropped) failed too; each one logged
     mag_out_of_order: int = 0  # raw samples older than the one before
     # alignment (magsphere.pairing.AlignmentCounters)
     mag_held: int = 0
@@ -198,7 +200,7 @@ class VehiclePipeline:
         self._gyro_t: float | None = None
         self.counters: dict[str, int] = {
             "mag_in": 0, "accel_in": 0, "gyro_in": 0, "headings_out": 0, "level_assumed": 0,
-            "persisted": 0, "persist_failures": 0, "mag_out_of_order": 0,
+            "persisted": 0, "persist_failures": 0, "persist_lost": 0, "mag_out_of_order": 0,
         }
         self.faults: dict[str, int] = dict.fromkeys(FAULTS, 0)
         #: Why the last refused raw sample was refused (a key of faults).
@@ -278,6 +280,21 @@ class VehiclePipeline:
         self._dirty = False
         self.persist_error = None
         self.counters["persisted"] += 1
+
+    def persist_final(self) -> bool:
+        """The last attempt to write an unsaved calibration (at shutdown, or when the
+        vehicle is dropped), whatever the retry wait: True when nothing unsaved is
+        left. A failure is logged as the calibration lost and counted
+        (``persist_lost``); it is never dropped silently."""
+        self._persist_due_at = 0.0
+        self.persist_if_due()
+        if not self._dirty or self.state_path is None or self.estimator.calibration is None:
+            return True
+        self.counters["persist_lost"] += 1
+        log.error("%s: the calibration in force was never persisted and is lost (last "
+                  "attempt: %s); the next start begins from the previous record in %s",
+                  self.settings.vehicle, self.persist_error, self.settings.state_dir)
+        return False
 
     # ------------------------------------------------------ frames as they arrive
     def take_mag(self, s: MagSample, arrived_s: float) -> HeadingOutput | MagAnswer | None:

@@ -6,10 +6,10 @@ callbacks submit them, with a fake clock."""
 from __future__ import annotations
 
 from magsphere.online.types import MagSample
+from magsphere.transport import wire
 
 from magsphere.service import Frame, Service
 from magsphere.service_config import ServiceConfig, ServiceSection, ZenohSection
-from magsphere.transport import wire
 
 F = 50.0
 
