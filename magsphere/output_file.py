@@ -12,7 +12,9 @@ Policy for ``--output PATH`` (and ``--rerun-save``):
   ``/dev/full``), and writing into it cannot be made atomic; stdout redirection
   is the way to send a record to such a thing (``fit`` prints to stdout).
 - Otherwise the text goes to a temporary file in the same folder, which is
-  flushed, fsync'ed and renamed over PATH only when complete. A write error (a
+  flushed, fsync'ed and renamed over PATH only when complete (the writer of the
+  calibration records, magsphere/atomic_file.py: its flock keeps the service's
+  start-up sweep off a long write in progress). A write error (a
   full disk) removes the temporary file and leaves PATH as it was. An existing
   file keeps its permission bits; a new one gets the usual 0666 less the umask.
 """
@@ -22,9 +24,10 @@ from __future__ import annotations
 import contextlib
 import os
 import stat
-import tempfile
 from collections.abc import Iterable, Iterator
 from typing import IO
+
+from magsphere.atomic_file import atomic_text
 
 __all__ = ["OutputError", "atomic_output", "resolve_output"]
 
@@ -80,7 +83,6 @@ def atomic_output(path: str, inputs: Iterable[str] = (), flag: str = "--output",
     """A text file that replaces ``path`` (see the module doc) only if the block ends
     without an exception; OutputError for a refused target or a write error."""
     real = resolve_output(path, inputs, flag)
-    folder = os.path.dirname(real) or "."
     try:
         mode = stat.S_IMODE(os.stat(real).st_mode)
     except OSError:
@@ -88,21 +90,8 @@ def atomic_output(path: str, inputs: Iterable[str] = (), flag: str = "--output",
         os.umask(umask)
         mode = 0o666 & ~umask
     try:
-        fd, tmp = tempfile.mkstemp(prefix=".magsphere-", suffix=".tmp", dir=folder)
+        with atomic_text(real, newline=newline, mode=mode) as fh:
+            yield fh
     except OSError as exc:
-        raise OutputError(f"{flag}: cannot write {path}: {exc.strerror or exc}") from None
-    try:
-        try:
-            with os.fdopen(fd, "w", encoding="utf-8", newline=newline) as fh:
-                yield fh
-                fh.flush()
-                os.fsync(fh.fileno())
-            os.chmod(tmp, mode)
-            os.replace(tmp, real)
-        except OSError as exc:
-            raise OutputError(f"{flag}: cannot write {path}: {exc.strerror or exc}; "
-                              "nothing was written (the file is as it was)") from None
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
+        raise OutputError(f"{flag}: cannot write {path}: {exc.strerror or exc}; "
+                          "nothing was written (the file is as it was)") from None

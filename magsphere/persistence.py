@@ -1,9 +1,9 @@
 """Calibration records on disk: atomic, durable writes and validated reads.
 
-A write goes to a temporary file in the same folder, is flushed and fsync'ed,
-renamed over the target (atomic on POSIX) and the folder is fsync'ed, so a
-``kill -9`` or power loss at any moment leaves either the old or the new record,
-never a torn one.
+A write (magsphere/atomic_file.py) goes to a temporary file in the same folder,
+is flushed and fsync'ed, renamed over the target (atomic on POSIX) and the folder
+is fsync'ed, so a ``kill -9`` or power loss at any moment leaves either the old or
+the new record, never a torn one.
 """
 
 from __future__ import annotations
@@ -14,11 +14,11 @@ import logging
 import math
 import os
 import stat
-import tempfile
 import time
 from typing import Any
 
 from magsphere import vehicle_id
+from magsphere.atomic_file import TMP_PREFIX, TMP_SUFFIX, write_text_atomic
 from magsphere.online.record import (
     MAX_RECORD_CHARS,
     RecordError,
@@ -29,10 +29,12 @@ from magsphere.online.record import (
 from magsphere.online.types import Calibration
 from magsphere.provenance import record_of
 
+__all__ = ["TMP_ORPHAN_AGE_S", "TMP_PREFIX", "TMP_SUFFIX", "PersistError", "calibration_path",
+           "load_calibration", "record_json", "save_calibration", "sweep_temp_files",
+           "write_text_atomic"]
+
 log = logging.getLogger(__name__)
 
-#: Name pattern of the temporary files of write_text_atomic (prefix, suffix).
-TMP_PREFIX, TMP_SUFFIX = ".magsphere-", ".tmp"
 #: A writer holds an exclusive flock on its temporary file until it is renamed, so
 #: a file whose lock can be taken has no writer left (kill -9 releases the lock).
 #: Files younger than this (s, modification time) are left alone all the same: the
@@ -42,32 +44,6 @@ TMP_ORPHAN_AGE_S = 1.0
 
 class PersistError(OSError):
     """The record could not be written (disk full, read-only folder, ...)."""
-
-
-def write_text_atomic(path: str, text: str, *, durable: bool = True) -> None:
-    """Replace ``path`` with ``text`` atomically (fsync'ed when ``durable``)."""
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix=TMP_PREFIX, suffix=TMP_SUFFIX, dir=folder)
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX)  # "a writer is alive" for sweep_temp_files
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-            if durable:
-                fh.flush()
-                os.fsync(fh.fileno())
-        os.replace(tmp, path)
-        if durable:
-            dfd = os.open(folder, os.O_RDONLY)
-            try:
-                os.fsync(dfd)
-            finally:
-                os.close(dfd)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
 
 
 def calibration_path(state_dir: str, vehicle: str) -> str:

@@ -162,3 +162,24 @@ def test_full_disk_for_a_new_file_leaves_nothing(capsys, log, tmp_path, monkeypa
     code, _, err = run(capsys, "replay", log, "-o", tmp_path / "new.csv")
     assert code == 2 and "No space left on device" in err
     assert list(pathlib.Path(tmp_path).iterdir()) == []
+
+
+def test_the_start_up_sweep_keeps_a_long_output_write_in_progress(tmp_path) -> None:
+    """``--output`` uses the records' writer (magsphere/atomic_file.py): its flock
+    tells the sweep of a starting service that the temporary file has a live writer
+    (the old copy of the writer took no lock: the sweep removed the file and the
+    output failed)."""
+    import time
+
+    from magsphere.output_file import atomic_output
+    from magsphere.persistence import TMP_ORPHAN_AGE_S, sweep_temp_files
+
+    out = tmp_path / "out.csv"
+    with atomic_output(str(out)) as fh:
+        fh.write("t_s,heading\n")
+        fh.flush()
+        later = time.time() + 10 * TMP_ORPHAN_AGE_S  # the file is old enough to sweep
+        assert sweep_temp_files(str(tmp_path), now=later) == []
+        fh.write("0.0,1.0\n")
+    assert out.read_text() == "t_s,heading\n0.0,1.0\n"
+    assert [p.name for p in tmp_path.iterdir()] == ["out.csv"]
