@@ -146,6 +146,18 @@ class Service:
         #: When set, a pipeline is created only for the vehicles it admits (a sharded
         #: fleet: not for a vehicle just handed over whose frames were still queued).
         self.admit: Callable[[str], bool] | None = None
+        # fleet slots: the arrival (monotonic s) of each served vehicle's last frame
+        # (vehicle_idle_s, vehicle_evict_idle_s), and the new-vehicle token bucket of
+        # submit (new_vehicles_per_s): tokens, last refill, ids admitted not yet created
+        self._fleet = svc.vehicle == "*"
+        self._last_frame: dict[str, float] = {}
+        self._new_rate = svc.new_vehicles_per_s
+        self._new_tokens = svc.new_vehicles_per_s
+        self._new_t = clock()
+        self._admitted: set[str] = set()
+        #: Called with a vehicle's id when its slot expired or was evicted (its
+        #: pipeline is gone): the frontends drop its publishers and answers.
+        self.vehicle_dropped: list[Callable[[str], None]] = []
 
     # -------------------------------------------------------------- intake
     def submit(self, frame: Frame) -> None:
@@ -156,11 +168,29 @@ class Service:
         if size > self.max_frame_bytes:
             self.drop(f"bad_{frame.kind}_frame:{wire.WireReason.TOO_LARGE.value}")
             return
+        vid = frame.vehicle
+        if self._fleet and vid not in self.vehicles and vid not in self._admitted and (
+                not self._admit_new(vid)):
+            self.drop("new_vehicle_rate")
+            return
         n = self.queue.put(frame, size)
         with self._lock:
             self.counters["received"] += 1
             if n:
                 self.dropped["queue_full"] += n
+
+    def _admit_new(self, vid: str) -> bool:
+        """The new-vehicle token bucket (new_vehicles_per_s, one second's worth)."""
+        with self._lock:
+            now = self.clock()
+            rate = self._new_rate
+            self._new_tokens = min(rate, self._new_tokens + (now - self._new_t) * rate)
+            self._new_t = now
+            if self._new_tokens < 1.0:
+                return False
+            self._new_tokens -= 1.0
+            self._admitted.add(vid)
+            return True
 
     def drop(self, reason: str, detail: str = "") -> None:
         """Count a frame dropped before it reached the queue (transport-level)."""
@@ -181,9 +211,11 @@ class Service:
         p = self.vehicles.get(vehicle_id)
         if p is not None:
             return p
-        if len(self.vehicles) >= self.cfg.service.max_vehicles or (
-                self.admit is not None and not self.admit(vehicle_id)):
+        if self.admit is not None and not self.admit(vehicle_id):
             return None
+        if len(self.vehicles) >= self.cfg.service.max_vehicles and not self._evict_idlest():
+            return None
+        self._admitted.discard(vehicle_id)
         svc = self.cfg.service
         settings = VehicleSettings(
             vehicle=vehicle_id, state_dir=svc.state_dir or None,
@@ -208,6 +240,7 @@ class Service:
         are answered, its calibration persisted and its pipeline dropped; a later
         frame creates it anew, from the state folder. False if it had none."""
         p = self.vehicles.pop(vehicle_id, None)
+        self._last_frame.pop(vehicle_id, None)
         if self._holding.pop(vehicle_id, None) is not None and p is not None:
             self._answer_all(vehicle_id, p, p.release_due(math.inf))
         if p is None:
@@ -216,6 +249,36 @@ class Service:
             self.counters["calibrations_lost"] += 1
         log.info("vehicle %s: pipeline dropped", vehicle_id)
         return True
+
+    def _drop_slot(self, vehicle_id: str, counter: str) -> None:
+        """Free an idle vehicle's slot (expired or evicted): forget it, tell the frontends."""
+        self.forget(vehicle_id)
+        self.counters[counter] += 1
+        for fn in self.vehicle_dropped:
+            _safe(fn, vehicle_id)
+
+    def _evict_idlest(self) -> bool:
+        """max_vehicles are served: free the slot of the vehicle idle longest if it has
+        had no frame for vehicle_evict_idle_s; True when a slot was freed."""
+        if not self._last_frame:
+            return False
+        vid, t = min(self._last_frame.items(), key=lambda kv: kv[1])
+        if self.clock() - t < self.cfg.service.vehicle_evict_idle_s:
+            return False
+        self._drop_slot(vid, "vehicles_evicted")
+        return True
+
+    def expire_idle(self, now: float) -> int:
+        """Drop the vehicles with no frame for vehicle_idle_s (0: never); how many."""
+        idle_s = self.cfg.service.vehicle_idle_s
+        if not idle_s or not self._fleet:
+            return 0
+        gone = [v for v, t in self._last_frame.items() if now - t >= idle_s]
+        for vid in gone:
+            self._drop_slot(vid, "vehicles_expired")
+        if gone:
+            log.info("%d idle vehicle(s) dropped (no frame for %.0f s)", len(gone), idle_s)
+        return len(gone)
 
     def process(self, f: Frame) -> HeadingOutput | None:
         """Handle one frame; bad frames are counted and dropped, never raised.
@@ -239,6 +302,7 @@ class Service:
                               self.admit(f.vehicle) else "too_many_vehicles")
                 return None
             arrived = f.received_ns * 1e-9 if f.received_ns else self.clock()
+            self._last_frame[f.vehicle] = arrived
             out = self._route(p, f.vehicle, sample, arrived)
             if out is not None and f.received_ns:
                 self._latency_ns[self._latency_n % LATENCY_WINDOW] = (
@@ -341,6 +405,10 @@ class Service:
             # vehicles whose calibration could not be persisted when they were dropped
             # (vehicle_idle_s) or at shutdown: each one logged as lost
             "calibrations_lost": self.counters["calibrations_lost"],
+            # fleet slots freed: no frame for vehicle_idle_s, or taken by a new vehicle
+            # when max_vehicles were served (vehicle_evict_idle_s)
+            "vehicles_expired": self.counters["vehicles_expired"],
+            "vehicles_evicted": self.counters["vehicles_evicted"],
             "dropped": dropped,
             "dropped_total": sum(dropped.values()),
             "queue_depth": self.queue.qsize(),
@@ -404,6 +472,8 @@ class Service:
         if now - self._last_status >= self.cfg.service.status_period_s:
             self._last_status = now
             self._mark_rate(now)
+            self.expire_idle(now)
+            self._admitted.clear()  # ids admitted whose frames never made a pipeline
             pending = set(self._status_round)  # left over from the last round (rare)
             self._status_round.extend(v for v in self.vehicles if v not in pending)
             total = self.status()

@@ -70,6 +70,21 @@ class ServiceSection:
     queue_max_bytes: int = 16 * 1024 * 1024
     #: Most vehicles one process serves in fleet mode (more are counted, dropped).
     max_vehicles: int = 1000
+    #: Fleet: a vehicle with no frame for this long (s) is dropped at the next status
+    #: round (its calibration persisted; a later frame warm-starts it anew), counted
+    #: ``vehicles_expired``. 0 = never.
+    vehicle_idle_s: float = 300.0
+    #: Fleet: when max_vehicles are served, a new vehicle takes the slot of the one
+    #: idle longest if that one has had no frame for at least this long (s; counted
+    #: ``vehicles_evicted``): junk ids cannot lock the real vehicles out. A vehicle
+    #: sending frames more often than this is never evicted.
+    vehicle_evict_idle_s: float = 1.0
+    #: Fleet: most new vehicles admitted per second (a token bucket holding one
+    #: second's worth); frames of further new ids are dropped in the transport
+    #: callback, before the queue, counted ``new_vehicle_rate``. A pipeline costs
+    #: about 1.3 ms to create here: a burst of new ids must not fill the queue and
+    #: push the served vehicles' frames out of it.
+    new_vehicles_per_s: float = 100.0
     #: Fuse a gyro stream with the magnetic heading (Kalman filter, table [gyro]).
     gyro_fusion: bool = False
     #: Longest wait (s) of a raw sample for the accelerometer sample of its time when
@@ -112,6 +127,11 @@ class ServiceSection:
         for name in ("queue_size", "max_vehicles", "estimator_backlog"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"service.{name}: must be >= 1, got {getattr(self, name)!r}")
+        for name in ("vehicle_idle_s", "vehicle_evict_idle_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ConfigError(f"service.{name}: must be >= 0 s, got {v!r}")
+        _positive("service.new_vehicles_per_s", self.new_vehicles_per_s)
         if self.queue_max_bytes < QUEUE_MIN_BYTES:
             raise ConfigError(f"service.queue_max_bytes: must be >= {QUEUE_MIN_BYTES} (one "
                               f"largest frame), got {self.queue_max_bytes!r}")

@@ -59,6 +59,7 @@ class ZenohFrontend:
         self._queryable = None
         self.encoding = cfg.service.encoding
         self.shard = None  # a sharded fleet instance (magsphere/shard.py)
+        service.vehicle_dropped.append(self.forget)  # an idle slot freed: its outputs go
         if cfg.fleet.shard:
             from magsphere.shard import FleetShard
 
