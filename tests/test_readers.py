@@ -284,6 +284,94 @@ def test_ardupilot_bin_undoes_arducopter_correction_and_gives_the_csv_record(cap
     assert not np.allclose(c.get("offset", [0, 0, 0]), a["offset"], atol=1.0)
 
 
+def _pymavlink_reference(log, inst):
+    """The log read with pymavlink's own DFReader_binary, ArduPilot's correction
+    undone here from its formula (AP_Compass_Backend::correct_field:
+    logged = D (s (raw + ofs)) + mot), each field sample paired with the latest
+    IMU (instance 0) sample not newer and at most 0.2 s older."""
+    from pymavlink import DFReader
+
+    r = DFReader.DFReader_binary(str(log))
+    params, imu, rows = {}, None, []
+    mag_type = "MAG" if inst == 0 else f"MAG{inst + 1}"
+    sfx = "" if inst == 0 else str(inst + 1)
+    while (m := r.recv_msg()) is not None:
+        kind = m.get_type()
+        if kind == "PARM":
+            params[m.Name] = m.Value
+        elif kind == "IMU":
+            imu = (m.TimeUS * 1e-6, [m.AccX, m.AccY, m.AccZ], [m.GyrX, m.GyrY, m.GyrZ])
+        elif kind == mag_type:
+            t = m.TimeUS * 1e-6
+            d = np.array([[params[f"COMPASS_DIA{sfx}_X"], params[f"COMPASS_ODI{sfx}_X"],
+                           params[f"COMPASS_ODI{sfx}_Y"]],
+                          [params[f"COMPASS_ODI{sfx}_X"], params[f"COMPASS_DIA{sfx}_Y"],
+                           params[f"COMPASS_ODI{sfx}_Z"]],
+                          [params[f"COMPASS_ODI{sfx}_Y"], params[f"COMPASS_ODI{sfx}_Z"],
+                           params[f"COMPASS_DIA{sfx}_Z"]]])
+            s = params.get(f"COMPASS_SCALE{sfx}", 0.0) or 1.0
+            logged = np.array([m.MagX, m.MagY, m.MagZ], float)
+            mot = np.array([m.MOfsX, m.MOfsY, m.MOfsZ], float)
+            raw = np.linalg.solve(d, logged - mot) / s - np.array([m.OfsX, m.OfsY, m.OfsZ])
+            paired = imu is not None and imu[0] <= t and t - imu[0] <= 0.2
+            nan3 = [np.nan] * 3
+            rows.append([t, *raw, *(imu[1] if paired else nan3), *(imu[2] if paired else nan3)])
+    return np.array(rows), params
+
+
+@pytest.mark.parametrize("inst", [0, 1, 2])
+def test_ardupilot_bin_from_pymavlink_gives_the_csv_record(capsys, tmp_path, inst):
+    """pymavlink's own test log (ArduPlane 3.8, three compasses as MAG, MAG2, MAG3,
+    the pre-3.6 layout with MOfsX..Z): our reader recovers the raw field pymavlink's
+    reader and ArduPilot's formula give, and fit gives the record of that CSV."""
+    from magsphere.readers import ReadOptions, open_log
+
+    log = DATA / "pymavlink_test.BIN"
+    ref, params = _pymavlink_reference(log, inst)
+    assert len(ref) == 8
+    sfx = "" if inst == 0 else str(inst + 1)
+    assert params[f"COMPASS_DIA{sfx}_X"] != 1.0 or inst > 0  # instance 0 has a real D
+    st, chunks = open_log(str(log), ReadOptions(instance=inst))
+    got = list(chunks)
+    np.testing.assert_allclose(np.concatenate([c.t_s for c in got]), ref[:, 0], rtol=0,
+                               atol=1e-9)
+    np.testing.assert_allclose(np.concatenate([c.raw for c in got]), ref[:, 1:4] * 0.1,
+                               rtol=1e-12, atol=1e-9)  # mG -> uT
+    np.testing.assert_allclose(np.concatenate([c.accel for c in got]), ref[:, 4:7], rtol=1e-6)
+    assert st.log_calibration["parameters"][f"COMPASS_OFS{sfx}_X"] == pytest.approx(
+        params[f"COMPASS_OFS{sfx}_X"])
+    csv = write_csv(tmp_path / "ref.csv", ref[:, 0], ref[:, 1:4] * 0.1, ref[:, 4:7],
+                    ref[:, 7:10])
+    code_a, a, err = fit(capsys, log, "--instance", inst)
+    code_b, b, _ = fit(capsys, csv, "--units", "uT")
+    assert code_a == code_b, err
+    same_record(a, b, rtol=1e-7, atol=1e-9)
+    assert a["log_calibration"]["source"] == "ardupilot" and a["input_units"] == "mG"
+
+
+def test_ardupilot_pre36_motor_compensation_is_undone(capsys, rec, tmp_path):
+    """Logs before ArduPilot 3.6 name the motor compensation MOfsX..Z (not MOX..Z)."""
+    n = len(rec)
+    raw_mg = np.asarray(rec.raw) * 10.0
+    mot = np.zeros((n, 3), dtype=int)
+    mot[n // 3:] = [40, -25, 12]
+    logged = raw_mg + mot  # no offsets or matrix in force: logged = raw + mot
+    out = bytearray(_df_fmt(128, "FMT", "BBnNZ", "Type,Length,Name,Format,Columns", 89))
+    out += _df_fmt(65, "MAG", "QhhhhhhhhhBI",
+                   "TimeUS,MagX,MagY,MagZ,OfsX,OfsY,OfsZ,MOfsX,MOfsY,MOfsZ,Health,S", 34)
+    for i in range(n):
+        us = 10_000_000 + i * 20_000
+        out += b"\xa3\x95\x41" + struct.pack("<Q9hBI", us, *np.round(logged[i]).astype(int),
+                                               0, 0, 0, *mot[i], 1, us)
+    log = tmp_path / "old.bin"
+    log.write_bytes(bytes(out))
+    from magsphere.readers import ReadOptions, open_log
+
+    _, chunks = open_log(str(log), ReadOptions())
+    rd = np.concatenate([c.raw for c in chunks])
+    np.testing.assert_allclose(rd, np.asarray(rec.raw), atol=0.06)
+
+
 # ------------------------------------------------------------------ PX4
 def test_px4_ulg_from_pyulog_gives_the_csv_record(capsys, tmp_path):
     from pyulog import ULog

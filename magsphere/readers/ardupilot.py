@@ -9,7 +9,8 @@ the body frame (FRD, ``COMPASS_ORIENT`` and ``AHRS_ORIENTATION`` applied):
 with ``ofs`` the offsets in force (logged in the same message: OfsX..Z), ``s`` the
 ``COMPASS_SCALE`` factor (0: none), ``D`` the symmetric matrix of ``COMPASS_DIA_*``
 (all 0: identity) and ``COMPASS_ODI_*`` (parameters, ``PARM`` messages), ``mot``
-the motor compensation in force (logged: MOX..MOZ). The reader undoes it:
+the motor compensation in force (logged: MOX..MOZ; MOfsX..MOfsZ in logs before
+ArduPilot 3.6). The reader undoes it:
 
     raw = D^-1 (logged - mot) / s - ofs
 
@@ -154,6 +155,11 @@ def records(fh, wanted: set[str], stats: LogStats) -> Iterator[tuple[str, dict]]
         stats.notes.append(f"{junk} bytes of the log were not records (skipped)")
 
 
+#: The MAG columns of the motor compensation in force: today's name, and the name
+#: in logs of ArduPilot before 3.6 (Copter 3.4/3.5: "MOfsX,MOfsY,MOfsZ").
+_MOTOR_COLUMNS = (("MOX", "MOfsX"), ("MOY", "MOfsY"), ("MOZ", "MOfsZ"))
+
+
 def read(path: str, stats: LogStats, opts: ReadOptions) -> Iterator[LogChunk]:
     if not os.path.isfile(path):
         raise LogFormatError(f"{path}: log file not found")
@@ -203,7 +209,7 @@ def read(path: str, stats: LogStats, opts: ReadOptions) -> Iterator[LogChunk]:
                                          f"is {scale!r}: the raw field cannot be recovered")
             t = m["TimeUS"] * 1e-6
             logged = np.array([m["MagX"], m["MagY"], m["MagZ"]], dtype=float)
-            mot = np.array([m.get("MOX", 0.0), m.get("MOY", 0.0), m.get("MOZ", 0.0)], dtype=float)
+            mot = np.array([m.get(x, m.get(old, 0.0)) for x, old in _MOTOR_COLUMNS], dtype=float)
             ofs = np.array([m["OfsX"], m["OfsY"], m["OfsZ"]], dtype=float)
             raw = d_inv @ (logged - mot) / scale - ofs
             chunk = out.add(t, raw, acc.at(t), gyr.at(t))
