@@ -325,9 +325,12 @@ class Service:
             if type(got) is HeadingOutput:  # answered as it arrived (the common case)
                 self._publish(vehicle, p, got)
                 return got
+            if type(got) is list:  # its ahead guard decided (magsphere/ahead_guard.py)
+                self._hold_for(vehicle, p)
+                self._answer_all(vehicle, p, got)
+                return None
             if got is None or got.waited:  # it was held: release_due asks it from now on
-                self._holding.setdefault(vehicle, p)
-                self._release_at = min(self._release_at, p.aligner.next_deadline)
+                self._hold_for(vehicle, p)
             if got is not None:  # refused now, or the oldest held one (too many wait)
                 self._answer_all(vehicle, p, (got,))
             return None
@@ -337,8 +340,15 @@ class Service:
                 self._answer_all(vehicle, p, answers)
         elif isinstance(s, GyroSample):
             p.take_gyro(s)
+        if p.ahead_deadline < self._release_at:  # its ahead guard holds it
+            self._hold_for(vehicle, p)
         self.counters["used"] += 1
         return None
+
+    def _hold_for(self, vehicle: str, p: VehiclePipeline) -> None:
+        """The vehicle holds samples: release_due asks it from now on."""
+        self._holding.setdefault(vehicle, p)
+        self._release_at = min(self._release_at, p.next_deadline)
 
     def _answer_all(self, vehicle: str, p: VehiclePipeline,
                     answers: Iterable[MagAnswer]) -> None:
@@ -372,7 +382,7 @@ class Service:
         nxt = math.inf
         for vehicle, p in self._holding.items():
             self._answer_all(vehicle, p, p.release_due(now))
-            nxt = min(nxt, p.aligner.next_deadline)
+            nxt = min(nxt, p.next_deadline)
         self._release_at = nxt
 
     def _announce(self, vehicle: str, p: VehiclePipeline) -> None:

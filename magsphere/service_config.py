@@ -277,6 +277,17 @@ class ChecksSection:
     #: A step forward in sample time longer than this (s) is counted as a gap
     #: ("mag_gaps"); the sample is used. > 0.
     gap_s: float = 5.0
+    #: A sample (raw, accelerometer or gyro, as it arrives) more than this many mean
+    #: intervals of its stream ahead of the stream's newest sample is held until the
+    #: stream's next sample: if that one is older, the held one was stamped in the
+    #: future and is dropped ("mag_time_future", "accel_time_future",
+    #: "gyro_time_future"), else it is used (a real gap). One future-stamped frame
+    #: then never blocks the genuine samples after it (magsphere/ahead_guard.py).
+    #: 0 = no guard; else > 1.
+    future_jump_periods: float = 3.0
+    #: Longest wait (s, arrival time) of such a held sample for the next sample of
+    #: its stream; it is then used. In (0, 10].
+    future_hold_s: float = 0.5
     #: Relative tolerance of |corrected field| around the calibration's field strength:
     #: outside [1 - tol, 1 + tol] the field is disturbed and the heading of that sample
     #: is published as null ("heading_withheld_field"; the sample still goes to the
@@ -300,6 +311,13 @@ class ChecksSection:
                               f"{self.max_norm_ratio!r}")
         _positive("checks.clock_reset_s", self.clock_reset_s)
         _positive("checks.gap_s", self.gap_s)
+        if not (math.isfinite(self.future_jump_periods) and (
+                self.future_jump_periods == 0 or self.future_jump_periods > 1)):
+            raise ConfigError(f"checks.future_jump_periods: must be 0 (no guard) or > 1, "
+                              f"got {self.future_jump_periods!r}")
+        if not (math.isfinite(self.future_hold_s) and 0 < self.future_hold_s <= 10):
+            raise ConfigError(f"checks.future_hold_s: must be in (0, 10] s, got "
+                              f"{self.future_hold_s!r}")
         for name in ("sensor_id", "imu_sensor_id"):
             v = getattr(self, name)
             if not -1 <= v <= 65535:

@@ -34,6 +34,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from magsphere import vehicle_id
+from magsphere.ahead_guard import AheadGuard
 from magsphere.online.config import EstimatorConfig
 from magsphere.online.estimator import OnlineCalibrator
 from magsphere.online.heading import magnetic_heading_deg_scalar, true_heading_deg_scalar
@@ -76,7 +77,8 @@ FAULTS = ("mag_wrong_sensor", "mag_duplicate", "mag_time_backwards", "mag_zero",
           "mag_saturated", "mag_stuck", "mag_implausible", "mag_clock_resets", "mag_gaps",
           "mag_rate_changes", "mag_norm_reference_resets", "accel_wrong_sensor",
           "accel_zero", "accel_clock_resets", "gyro_wrong_sensor", "gyro_clock_resets",
-          "heading_withheld_field")
+          "heading_withheld_field", "mag_time_future", "accel_time_future",
+          "gyro_time_future")
 
 #: Oldest gyro sample (s before a raw sample) the gyro filter propagates with.
 GYRO_MAX_GAP_S = 1.0
@@ -127,6 +129,10 @@ class VehicleCounters:
     gyro_wrong_sensor: int = 0
     gyro_clock_resets: int = 0
     heading_withheld_field: int = 0
+    # a lone sample stamped ahead of its stream, dropped (magsphere/ahead_guard.py)
+    mag_time_future: int = 0
+    accel_time_future: int = 0
+    gyro_time_future: int = 0
 
     def faults(self) -> dict[str, int]:
         """The sample-check counters (the status's ``faults``)."""
@@ -238,6 +244,14 @@ class VehiclePipeline:
         self._published: Calibration | None = initial  # a warm start is not a change
         self._announced: Calibration | None = None
         self._last_mag_t = -math.inf
+        # a lone sample stamped ahead of its stream is held until the next one
+        # (magsphere/ahead_guard.py), per stream as it arrives (take_*)
+        self._ahead = {k: AheadGuard(ck.future_jump_periods, ck.future_hold_s,
+                                     ck.clock_reset_s) for k in ("mag", "accel", "gyro")}
+        self._mag_ahead = self._ahead["mag"]
+        #: When (monotonic s) a sample held by an ahead guard is used at the latest
+        #: (inf: none held); release_due must be called by then.
+        self.ahead_deadline = math.inf
 
     # -------------------------------------------------------------- state file
     @property
@@ -308,6 +322,11 @@ class VehiclePipeline:
         m = self._mount
         if m is not None:
             s = MagSample(s.t_s, s.seq, tuple(m @ np.asarray(s.field)), s.sensor_id)
+        if not self._mag_ahead.plain(s.t_s):
+            return self._take_mag_ahead(s, arrived_s)
+        return self._take_mag_now(s, arrived_s)
+
+    def _take_mag_now(self, s: MagSample, arrived_s: float) -> HeadingOutput | MagAnswer | None:
         al = self.aligner
         if not al.must_wait(s.t_s, arrived_s):
             # used now (an exception goes to the caller, which counts it for the frame)
@@ -319,6 +338,41 @@ class VehiclePipeline:
             return self._answer(al.pop_held(), True)
         return None
 
+    def _take_mag_ahead(self, s: MagSample, arrived_s: float) -> list[MagAnswer]:
+        """take_mag of a sample its ahead guard did not pass: the answers of what
+        was decided (the held one dropped as stamped in the future, or used)."""
+        use, dropped = self._mag_ahead.take(s, s.t_s, self._now())
+        out = [] if dropped is None else [self._future("mag", dropped)]
+        for x in use:
+            out.extend(self._as_answers(x, self._take_mag_now(x, arrived_s)))
+        self._ahead_due()
+        return out
+
+    def _future(self, kind: str, s: Any) -> MagAnswer | None:
+        """Count a sample dropped as stamped in the future; a raw one is answered."""
+        reason = f"{kind}_time_future"
+        self.faults[reason] += 1
+        log.debug("%s: a %s sample stamped %.3f s ahead of its stream was dropped",
+                  self.settings.vehicle, kind, s.t_s - self._ahead[kind].last_t)
+        return _new_answer(MagAnswer, (s, None, reason, False)) if kind == "mag" else None
+
+    @staticmethod
+    def _as_answers(s: MagSample, got: HeadingOutput | MagAnswer | None) -> list[MagAnswer]:
+        if got is None:  # held for its accelerometer sample
+            return []
+        if type(got) is HeadingOutput:
+            return [_new_answer(MagAnswer, (s, got, None, False))]
+        return [got]
+
+    def _ahead_due(self) -> None:
+        g = self._ahead
+        self.ahead_deadline = min(g["mag"].deadline, g["accel"].deadline, g["gyro"].deadline)
+
+    @property
+    def next_deadline(self) -> float:
+        """When (monotonic s) release_due next has something to use (inf: nothing)."""
+        return min(self.aligner.next_deadline, self.ahead_deadline)
+
     def take_accel(self, s: AccelSample, arrived_s: float) -> Iterable[MagAnswer]:
         """An accelerometer sample as it arrived; the answers of the held raw samples
         it lets through (those not newer than it), oldest first, each computed as
@@ -326,6 +380,19 @@ class VehiclePipeline:
         m = self._imu_mount
         if m is not None:
             s = AccelSample(s.t_s, s.seq, tuple(m @ np.asarray(s.accel)), s.sensor_id)
+        g = self._ahead["accel"]
+        if not g.plain(s.t_s):
+            use, dropped = g.take(s, s.t_s, self._now())
+            if dropped is not None:
+                self._future("accel", dropped)
+            out: list[MagAnswer] = []
+            for x in use:  # each one's answers taken before the next is noted
+                out.extend(self._take_accel_now(x, arrived_s))
+            self._ahead_due()
+            return out
+        return self._take_accel_now(s, arrived_s)
+
+    def _take_accel_now(self, s: AccelSample, arrived_s: float) -> Iterable[MagAnswer]:
         al = self.aligner
         early = al.keep_ahead("accel", s)
         if early is not None:
@@ -338,15 +405,48 @@ class VehiclePipeline:
         m = self._imu_mount
         if m is not None:
             s = GyroSample(s.t_s, s.seq, tuple(m @ np.asarray(s.gyro)), s.sensor_id)
+        g = self._ahead["gyro"]
+        if not g.plain(s.t_s):
+            use, dropped = g.take(s, s.t_s, self._now())
+            if dropped is not None:
+                self._future("gyro", dropped)
+            for x in use:
+                self._take_gyro_now(x)
+            self._ahead_due()
+            return
+        self._take_gyro_now(s)
+
+    def _take_gyro_now(self, s: GyroSample) -> None:
         early = self.aligner.keep_ahead("gyro", s)
         if early is not None:
             self.on_gyro(early)
 
     def release_due(self, now_s: float) -> Iterable[MagAnswer]:
         """Answers of the held raw samples whose wait ran out by now_s (all of
-        them with now_s = inf), oldest first."""
+        them with now_s = inf), oldest first; first the samples an ahead guard held
+        whose wait for the next sample of their stream ran out (used now)."""
+        if self.ahead_deadline <= now_s:
+            return self._release_ahead(now_s)
         n = self.aligner.due_by(now_s)
         return self._answer_held(n) if n else ()
+
+    def _release_ahead(self, now_s: float) -> list[MagAnswer]:
+        g = self._ahead
+        out: list[MagAnswer] = []
+        x = g["gyro"].due(now_s)
+        if x is not None:
+            self._take_gyro_now(x)
+        x = g["accel"].due(now_s)
+        if x is not None:
+            out.extend(self._take_accel_now(x, now_s))
+        x = g["mag"].due(now_s)
+        if x is not None:
+            out.extend(self._as_answers(x, self._take_mag_now(x, now_s)))
+        self._ahead_due()
+        n = self.aligner.due_by(now_s)
+        if n:
+            out.extend(self._answer_held(n))
+        return out
 
     def _answer_held(self, n: int) -> Iterable[MagAnswer]:
         if n == 1:  # the usual case: one held sample, no generator needed

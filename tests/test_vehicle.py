@@ -225,8 +225,10 @@ def test_every_counter_of_the_vehicle_is_in_its_status(tmp_path):
         p.take_mag(MagSample(t, i, rec.raw[i]), arrived_s=t)
     p.on_mag(MagSample(float(rec.t_s[-1]), len(rec) - 1, rec.raw[-1]))  # a duplicate
     p.on_accel(AccelSample(1e3, 0, (0.0, 0.0, 0.0)))  # a dead accelerometer
-    # a raw sample newer than the accelerometer stream waits for it
-    p.take_mag(MagSample(1e3 + 1.0, 9999, rec.raw[0]), arrived_s=float(rec.t_s[-1]))
+    # a raw sample newer than the accelerometer stream waits for it (one interval
+    # on: a sample far ahead of its stream is held by its ahead guard instead)
+    p.take_mag(MagSample(float(rec.t_s[-1]) + 0.02, 9999, rec.raw[0]),
+               arrived_s=float(rec.t_s[-1]))
     snap = p.snapshot()
     st = p.status()
     fields = {f.name for f in dataclasses.fields(VehicleCounters)}
