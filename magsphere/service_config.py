@@ -80,11 +80,12 @@ class ServiceSection:
     #: sending frames more often than this is never evicted.
     vehicle_evict_idle_s: float = 1.0
     #: Fleet: most new vehicles admitted per second (a token bucket holding one
-    #: second's worth); frames of further new ids are dropped in the transport
-    #: callback, before the queue, counted ``new_vehicle_rate``. A pipeline costs
-    #: about 1.3 ms to create here: a burst of new ids must not fill the queue and
-    #: push the served vehicles' frames out of it.
-    new_vehicles_per_s: float = 100.0
+    #: second's worth: a fleet of up to that many joins at once); frames of further
+    #: new ids are dropped in the transport callback, before the queue, counted
+    #: ``new_vehicle_rate`` (their vehicle gets in as tokens come back). A pipeline
+    #: costs about 1.3 ms to create here (500/s: 65 % of a core): a burst of new ids
+    #: must not fill the queue and push the served vehicles' frames out of it.
+    new_vehicles_per_s: float = 500.0
     #: Fuse a gyro stream with the magnetic heading (Kalman filter, table [gyro]).
     gyro_fusion: bool = False
     #: Longest wait (s) of a raw sample for the accelerometer sample of its time when

@@ -172,7 +172,7 @@ def test_idle_vehicles_expire_and_their_calibration_stays_persisted(tmp_path) ->
 
 def test_a_burst_of_new_ids_does_not_push_the_real_vehicle_out_of_the_queue(tmp_path) -> None:
     clock = Clock()
-    svc, sink = _fleet(tmp_path, clock, queue_size=2000)
+    svc, sink = _fleet(tmp_path, clock)  # the default queue_size (10 000)
     mags = _tumble(1000, seed=5)
     _drive(svc, clock, mags[:1])  # car1 is served already
     junk = MagSample(0.0, 0, (20.0, 5.0, -40.0), 0)
@@ -182,10 +182,10 @@ def test_a_burst_of_new_ids_does_not_push_the_real_vehicle_out_of_the_queue(tmp_
         svc.submit(Frame("mag", "car1", m))
         clock.t += 0.001
     st = svc.status()
-    assert st["dropped"].get("queue_full", 0) == 0  # old code: 18 979 dropped, car1's too
-    # about 100 new ids admitted (one second's worth and what the bucket refilled)
+    assert st["dropped"].get("queue_full", 0) == 0  # old code: 10 979 dropped, car1's too
+    # new_vehicles_per_s (500) admitted: one second's worth and what the bucket refilled
     admitted = 19_980 - st["dropped"]["new_vehicle_rate"]
-    assert 100 <= admitted <= 202 and st["queue_depth"] == admitted + 999
+    assert 500 <= admitted <= 1002 and st["queue_depth"] == admitted + 999
     while not svc.queue.empty():
         svc.process(svc.queue.get_nowait())
     assert sink.by_vehicle["car1"] == 1000
