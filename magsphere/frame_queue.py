@@ -13,7 +13,6 @@ CAN codec) is counted as :data:`SAMPLE_BYTES`.
 from __future__ import annotations
 
 import queue
-import threading
 from typing import Any, Generic, TypeVar
 
 #: Size (bytes) a frame whose payload is an already decoded sample is counted as.
@@ -25,7 +24,8 @@ F = TypeVar("F")
 
 def payload_bytes(payload: Any) -> int:
     """The bytes a payload is counted as (len of bytes / text, else SAMPLE_BYTES)."""
-    if isinstance(payload, bytes | bytearray | memoryview | str):
+    t = type(payload)
+    if t is bytes or t is str or t is bytearray or t is memoryview:
         return len(payload)
     return SAMPLE_BYTES
 
@@ -33,8 +33,10 @@ def payload_bytes(payload: Any) -> int:
 class FrameQueue(Generic[F]):
     """Multi-producer, single-consumer FIFO bounded in frames and payload bytes.
 
-    ``get`` / ``get_nowait`` / ``qsize`` / ``empty`` behave as those of
-    :class:`queue.SimpleQueue` (``queue.Empty`` when nothing comes).
+    Producers must be serialised by the caller (``put`` under the caller's lock:
+    the service's, which it holds for its counters anyway); the one consumer
+    needs no lock. ``get`` / ``get_nowait`` / ``qsize`` / ``empty`` behave as those
+    of :class:`queue.SimpleQueue` (``queue.Empty`` when nothing comes).
     """
 
     def __init__(self, max_frames: int, max_bytes: int) -> None:
@@ -43,15 +45,18 @@ class FrameQueue(Generic[F]):
         self.max_frames = max_frames
         self.max_bytes = max_bytes
         # SimpleQueue (C, no Condition objects: a put/get pair costs 0.1 us, not 1.3
-        # us) of (frame, size); the lock keeps the byte count and the bounds
+        # us) of (frame, size). The bytes queued are counted as three running sums,
+        # each written by one side only (no lock on the consumer's side): put and
+        # dropped by the producers (serialised), taken by the consumer
         self._q: queue.SimpleQueue[tuple[F, int]] = queue.SimpleQueue()
-        self._lock = threading.Lock()
-        self._bytes = 0
+        self._put = 0
+        self._dropped = 0
+        self._taken = 0
 
     @property
     def nbytes(self) -> int:
         """Payload bytes queued now."""
-        return self._bytes
+        return self._put - self._dropped - self._taken
 
     def qsize(self) -> int:
         return self._q.qsize()
@@ -60,31 +65,34 @@ class FrameQueue(Generic[F]):
         return self._q.empty()
 
     def put(self, frame: F, size: int) -> int:
-        """Queue a frame of ``size`` payload bytes; returns how many of the oldest
-        were dropped to keep both bounds (the new one is always kept: the caller
-        refuses a frame larger than max_bytes before it comes here)."""
+        """Queue a frame of ``size`` payload bytes (callers serialise producers);
+        returns how many of the oldest were dropped to keep both bounds (the new
+        one is always kept: the caller refuses a frame larger than max_bytes)."""
         q = self._q
-        dropped = 0
-        with self._lock:
-            while q.qsize() >= self.max_frames or (
-                    self._bytes + size > self.max_bytes and self._bytes > 0):
-                try:
-                    self._bytes -= q.get_nowait()[1]
-                except queue.Empty:  # the consumer took it meanwhile
-                    break
-                dropped += 1
-            self._bytes += size
+        put = self._put + size
+        if q.qsize() < self.max_frames and put - self._dropped - self._taken <= self.max_bytes:
+            self._put = put  # the usual case: room for it
             q.put_nowait((frame, size))
+            return 0
+        dropped = 0
+        while q.qsize() >= self.max_frames or (
+                self._put - self._dropped - self._taken + size > self.max_bytes):
+            try:
+                self._dropped += q.get_nowait()[1]
+            except queue.Empty:  # the consumer took it meanwhile
+                break
+            dropped += 1
+        self._put += size
+        q.put_nowait((frame, size))
         return dropped
 
-    def _took(self, item: tuple[F, int]) -> F:
-        with self._lock:
-            self._bytes -= item[1]
-        return item[0]
-
     def get_nowait(self) -> F:
-        return self._took(self._q.get_nowait())
+        frame, size = self._q.get_nowait()
+        self._taken += size
+        return frame
 
     def get(self, timeout: float | None = None) -> F:
         """The oldest frame, waiting at most ``timeout`` s for one (queue.Empty)."""
-        return self._took(self._q.get(timeout=timeout))
+        frame, size = self._q.get(timeout=timeout)
+        self._taken += size
+        return frame

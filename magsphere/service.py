@@ -164,7 +164,8 @@ class Service:
         """Thread-safe: queue a frame; when full (in frames or bytes), drop the
         oldest (counted as queue_full). A payload over max_frame_bytes is counted
         (bad_KIND_frame:too_large) and dropped here: it never takes queue memory."""
-        size = payload_bytes(frame.payload)
+        payload = frame.payload
+        size = len(payload) if type(payload) is bytes else payload_bytes(payload)
         if size > self.max_frame_bytes:
             self.drop(f"bad_{frame.kind}_frame:{wire.WireReason.TOO_LARGE.value}")
             return
@@ -173,9 +174,9 @@ class Service:
                 not self._admit_new(vid)):
             self.drop("new_vehicle_rate")
             return
-        n = self.queue.put(frame, size)
-        with self._lock:
+        with self._lock:  # also serialises the queue's producers
             self.counters["received"] += 1
+            n = self.queue.put(frame, size)
             if n:
                 self.dropped["queue_full"] += n
 
