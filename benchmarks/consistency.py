@@ -410,7 +410,8 @@ def broad_calibration(field_ut: float) -> Calibration:
 def broad_table(limit: int | None) -> str | None:
     if not BROAD_DIR.is_dir():
         return None
-    headers = ["trial", "calibration", "part", "samples", "with heading", "heading RMS deg",
+    headers = ["trial", "calibration", "part", "samples", "with heading", "no heading (n)",
+               "heading RMS deg",
                "median sigma deg", "coverage 1.96s", "mean NEES", "flag>3s", "Fusion RMS deg",
                "Madgwick common/best", "Mahony common/best"]
     rows = []
@@ -459,7 +460,8 @@ def broad_table(limit: int | None) -> str | None:
                 with_h = f"{np.mean(has[mask]):.2f}"
                 fm = fus_err[mask]
                 fr = f"{np.sqrt(np.nanmean(fm ** 2)):.2f}" if np.any(np.isfinite(fm)) else "-"
-                rows.append([trial, start, part, sc["n"], with_h, *_cells(sc), fr,
+                rows.append([trial, start, part, sc["n"], with_h, int(np.sum(mask & ~has)),
+                             *_cells(sc), fr,
                              f"{mc} / {mb}", f"{hc} / {hb}"])
     return table(headers, rows)
 
