@@ -20,7 +20,8 @@ update: the estimate is injected into the nominal ``R`` and bias ``b``.
   into the world, ``v = R m``, must point to magnetic north: the measurement is its
   azimuth ``atan2(v_y, v_x)`` (0 for the truth) with ``H = dphi/dv [v]x``. Only the
   heading is taken from it (a scalar update), so a field with a wrong dip cannot
-  tilt the attitude.
+  tilt the attitude; separately, when the caller knows the inclination, the
+  field's dip is a second scalar update (``dip_innovation``).
 
 The filter itself knows nothing about calibrations or disturbances: the output
 stage (``online.output_stage``) decides what is fused and with which noise.

@@ -8,9 +8,12 @@ frame (``Calibration.apply_body``), and the latest accelerometer and gyro sample
 How the attitude is found (``HeadingEstimate.source``):
 
 - GYRO: an error-state Kalman filter (``online.attitude``) integrates the gyro,
-  takes the accelerometer only while it measures gravity and the magnetometer only
-  while the sample is not disturbed; through a flagged disturbance it coasts on
-  the gyro. Heading = the filter's heading.
+  takes the accelerometer only while it measures gravity and the magnetometer
+  (azimuth, and dip against the reference) only while the sample is not
+  disturbed, compared with the attitude ``mag_delay_s`` before and with the
+  calibration's error taken as correlated over ``mag_error_correlation_deg`` of
+  turn (so it is averaged over attitudes, not followed); through a flagged
+  disturbance it coasts on the gyro. Heading = the filter's heading.
 - ACCEL: no gyro: roll and pitch from the specific force (``CONVENTIONS.md``),
   whose sigma grows with the dynamic acceleration (``| |f| - g |`` and the jerk);
   heading = atan2(-h_y, h_x) of this sample.
