@@ -255,6 +255,13 @@ class AttitudeFilter:
         """Fuse the field azimuth phi (rad) from :meth:`heading_innovation`; returns NEES."""
         return self._update(np.array([[phi]]), h, np.array([[sigma_rad**2]]))
 
+    def update_heading_and_dip(self, phi: float, h: np.ndarray, sigma_rad: float,
+                               dip_err: float, h_dip: np.ndarray, sigma_dip_rad: float) -> float:
+        """Fuse the azimuth (:meth:`heading_innovation`) and the dip error
+        (:meth:`dip_innovation`) in one update (independent noises); returns NEES."""
+        return self._update(np.array([[phi], [dip_err]]), np.vstack([h, h_dip]),
+                            np.diag([sigma_rad**2, sigma_dip_rad**2]))
+
     def _update(self, z: np.ndarray, h: np.ndarray, r: np.ndarray) -> float:
         kf = self._kf
         kf.x = np.zeros((6, 1))

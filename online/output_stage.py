@@ -482,9 +482,11 @@ class HeadingOutputStage:
             # attitude, so it is not averaged: it is added to the published sigma
             var_c = float(g_m @ s_cal @ g_m)
             n_corr = self._correlation_samples(gyro_rad_s, dt)
-            filt.update_heading(phi, h, math.sqrt(var_white + var_c * n_corr))
+            sig_h = math.sqrt(var_white + var_c * n_corr)
             dip_ref = self._reference_dip_deg()
-            if cfg.fuse_dip and dip_ref is not None:
+            if not cfg.fuse_dip or dip_ref is None:
+                filt.update_heading(phi, h, sig_h)
+            else:
                 # the dip holds the tilt across the field (the accelerometer rarely
                 # measures gravity alone under handheld motion); its noise: the
                 # field's white noise and calibration error across |m|, averaged alike
@@ -492,9 +494,9 @@ class HeadingOutputStage:
                 var_dw = (sigma_n / nm) ** 2 + float(w_b @ w_b) * cfg.mag_timing_sigma_s**2
                 u = m / nm
                 var_dc = max(float(np.trace(s_cal)) - float(u @ s_cal @ u), 0.0) / (2.0 * nm * nm)
-                z_dip, h_dip = filt.dip_innovation(m, math.radians(dip_ref), self._delayed_rotation(
-                    t_s))
-                filt.update_heading(z_dip, h_dip, math.sqrt(var_dw + var_dc * n_corr))
+                z_dip, h_dip = filt.dip_innovation(m, math.radians(dip_ref), r)
+                filt.update_heading_and_dip(phi, h, sig_h, z_dip, h_dip,
+                                            math.sqrt(var_dw + var_dc * n_corr))
             self._coast_since = None
             if f is not None:
                 self._learn_dip(m, down, abs(float(np.linalg.norm(f)) - GRAVITY_M_S2))
