@@ -160,6 +160,11 @@ class DeferredEstimator:
         return self._thread.submit(self, field, accel)
 
     @property
+    def thread(self) -> EstimatorThread:
+        """The thread running its updates (to wrap a replacement estimator)."""
+        return self._thread
+
+    @property
     def calibration(self):
         return self._seen[0]
 

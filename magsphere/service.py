@@ -17,6 +17,7 @@ persisted and the sessions are closed.
 from __future__ import annotations
 
 import collections
+import concurrent.futures
 import logging
 import math
 import queue
@@ -28,6 +29,7 @@ from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 
+from magsphere.confirmation import ConfirmOutcome
 from magsphere.estimator_thread import EstimatorThread
 from magsphere.online.types import (
     AccelSample,
@@ -61,6 +63,10 @@ _SAMPLE_TYPES = (MagSample, AccelSample, GyroSample)
 #: Time (s) one call of Service.periodic may spend on status messages and writes
 #: before it lets the queued frames through (at least one vehicle per call).
 PERIODIC_BUDGET_S = 0.001
+
+#: Longest wait (s) of a confirm query (a transport thread) for the processing
+#: thread to apply it; the loop takes requests at least every 50 ms.
+CONFIRM_WAIT_S = 5.0
 
 class Frame(NamedTuple):
     """One item on the queue: a payload (Zenoh) or an already decoded sample (CAN).
@@ -139,6 +145,10 @@ class Service:
         #: When set, a pipeline is created only for the vehicles it admits (a sharded
         #: fleet: not for a vehicle just handed over whose frames were still queued).
         self.admit: Callable[[str], bool] | None = None
+        # operators' answers to held calibration moves, applied by the processing
+        # thread (it owns the pipelines): (vehicle, action, id, future of the reply)
+        self._confirms: queue.SimpleQueue[tuple[str, str, int | None,
+                                                concurrent.futures.Future]] = queue.SimpleQueue()
 
     # -------------------------------------------------------------- intake
     def submit(self, frame: Frame) -> None:
@@ -184,7 +194,7 @@ class Service:
             gyro=self.cfg.gyro if svc.gyro_fusion else None,
             declination_deg=self.declination_deg, pair_max_gap_s=svc.pair_max_gap_s,
             checks=self.cfg.checks, alignment=self._alignment, mount=svc.mount,
-            imu_mount=svc.imu_mount,
+            imu_mount=svc.imu_mount, persistence=self.cfg.persistence,
         )
         p = VehiclePipeline(settings, now=self.clock)
         if self.estimator_thread is not None:
@@ -382,6 +392,7 @@ class Service:
         """
         if self.heartbeat is not None:
             self.heartbeat()
+        self._apply_confirms()
         for fn in self.housekeeping:
             _safe(fn)
         now = self.clock()
@@ -407,6 +418,40 @@ class Service:
                     _safe(sink.status, vid, st)
             if self.clock() >= deadline:
                 break
+
+    # ------------------------------------------------- operator confirmation
+    def confirm(self, vehicle: str, action: str, want_id: int | None = None,
+                timeout_s: float = CONFIRM_WAIT_S) -> dict:
+        """Thread-safe: an operator's answer to the vehicle's held calibration move
+        ("accept" or "reject"; ``want_id``: the ``pending_id`` it answers). Applied
+        by the processing thread; returns its reply (``result``: a ConfirmOutcome)."""
+        fut: concurrent.futures.Future = concurrent.futures.Future()
+        self._confirms.put((vehicle, action, want_id, fut))
+        try:
+            return fut.result(timeout_s)
+        except concurrent.futures.TimeoutError:
+            fut.cancel()
+            return {"vehicle": vehicle, "result": ConfirmOutcome.BUSY.value}
+
+    def _apply_confirms(self) -> None:
+        while True:
+            try:
+                vehicle, action, want_id, fut = self._confirms.get_nowait()
+            except queue.Empty:
+                return
+            if not fut.set_running_or_notify_cancel():
+                continue  # the asker gave up waiting
+            try:
+                p = self.vehicles.get(vehicle)
+                if p is None:
+                    reply = {"result": ConfirmOutcome.NOT_SERVED.value}
+                else:
+                    reply = p.confirm(action, want_id)
+                    self._announce(vehicle, p)  # the calibration in force, if it changed
+                fut.set_result({"vehicle": vehicle, **reply})
+            except Exception as exc:  # as in process(): a bug is logged, the loop goes on
+                log.exception("internal error on a confirmation for %s", vehicle)
+                fut.set_exception(exc)
 
     def start_estimator_thread(self) -> EstimatorThread:
         """Run the estimators' updates on their own thread from now on (see

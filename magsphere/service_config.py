@@ -165,6 +165,8 @@ class KeysSection:
     calibration: str = "vehicle/{vehicle}/mag/calibration"
     status: str = "vehicle/{vehicle}/mag/status"
     alive: str = "vehicle/{vehicle}/alive/magsphere"
+    #: queryable: an operator's answer to a held calibration move ([persistence])
+    confirm: str = "vehicle/{vehicle}/mag/confirm"
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -259,6 +261,20 @@ class ChecksSection:
     #: The same for the accelerometer and gyro ("accel_wrong_sensor",
     #: "gyro_wrong_sensor"). -1 = the id of the first sample of each stream.
     imu_sensor_id: int = -1
+    #: Two sources on one raw key: a raw sample whose seq does not follow the one
+    #: before (not greater, and not the same t and seq: a duplicate), or whose t
+    #: steps back by less than clock_reset_s, is an interleaving event; this many
+    #: events among the last two_sources_window raw samples flag two publishers
+    #: ("mag_two_sources" counts the events). One sensor gives at most one per seq
+    #: wrap (CAN: 256 samples) or restart. 0 = no check.
+    two_sources_events: int = 3
+    #: Raw samples (a count) the interleaving events are counted over. >= 1.
+    two_sources_window: int = 100
+    #: While two sources are flagged, no raw sample is folded into the estimator
+    #: (the calibration in force is kept; headings are still published and the
+    #: status says "two_sources": true), so an interleaved second publisher cannot
+    #: move the calibration. false: only counted.
+    two_sources_freeze: bool = True
 
     def __post_init__(self) -> None:
         for name in ("stuck_s", "mag_range", "field_tolerance"):
@@ -274,6 +290,39 @@ class ChecksSection:
             v = getattr(self, name)
             if not -1 <= v <= 65535:
                 raise ConfigError(f"checks.{name}: must be -1 or in [0, 65535], got {v!r}")
+        if self.two_sources_events < 0:
+            raise ConfigError(f"checks.two_sources_events: must be >= 0, got "
+                              f"{self.two_sources_events!r}")
+        if not 1 <= self.two_sources_window <= 100_000:
+            raise ConfigError(f"checks.two_sources_window: must be in [1, 100000], got "
+                              f"{self.two_sources_window!r}")
+
+
+@dataclass(frozen=True)
+class PersistenceSection:
+    """``[persistence]``: what may be written to the state folder without an operator.
+
+    A calibration whose heading change against the persisted one (the worst level
+    heading, at the estimator's reference inclination; magsphere/confirmation.py)
+    exceeds ``confirm_move_above_deg`` is held for an operator's confirmation (the
+    Zenoh query ``vehicle/ID/mag/confirm?action=accept|reject``, docs/service.md):
+    not persisted, and not put in force unless ``unconfirmed_in_force``.
+    """
+
+    #: Heading change (deg, worst level heading) above which a new calibration
+    #: needs an operator's confirmation before it is persisted. Successive
+    #: acceptances of one vehicle move the heading by well under 1 deg; a new
+    #: payload or a poisoned stream by tens. 0 = never ask. In [0, 180].
+    confirm_move_above_deg: float = 5.0
+    #: A held calibration is put in force (headings computed with it, flagged in
+    #: the status) instead of keeping the persisted one until it is confirmed.
+    unconfirmed_in_force: bool = False
+
+    def __post_init__(self) -> None:
+        v = self.confirm_move_above_deg
+        if not (isinstance(v, (int, float)) and math.isfinite(v) and 0 <= v <= 180):
+            raise ConfigError(f"persistence.confirm_move_above_deg: must be in [0, 180] deg, "
+                              f"got {v!r}")
 
 
 @dataclass(frozen=True)
@@ -446,6 +495,7 @@ class ServiceConfig:
     checks: ChecksSection = field(default_factory=ChecksSection)
     fleet: FleetSection = field(default_factory=FleetSection)
     ros2: Ros2Section = field(default_factory=Ros2Section)
+    persistence: PersistenceSection = field(default_factory=PersistenceSection)
 
     def __post_init__(self) -> None:
         if self.fleet.shard and (self.service.vehicle != "*" or self.service.transport != "zenoh"

@@ -34,6 +34,8 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from magsphere import vehicle_id
+from magsphere.confirmation import ConfirmOutcome, MoveGuard
+from magsphere.estimator_thread import DeferredEstimator
 from magsphere.online.config import EstimatorConfig
 from magsphere.online.estimator import OnlineCalibrator
 from magsphere.online.heading import magnetic_heading_deg_scalar, true_heading_deg_scalar
@@ -49,7 +51,8 @@ from magsphere.online.types import (
 )
 from magsphere.pairing import AlignmentConfig, History, StreamAligner
 from magsphere.persistence import PersistError, load_calibration, save_calibration
-from magsphere.service_config import ChecksSection
+from magsphere.service_config import ChecksSection, PersistenceSection
+from magsphere.sources import SourceWatch
 
 log = logging.getLogger(__name__)
 
@@ -76,7 +79,7 @@ FAULTS = ("mag_wrong_sensor", "mag_duplicate", "mag_time_backwards", "mag_zero",
           "mag_saturated", "mag_stuck", "mag_implausible", "mag_clock_resets", "mag_gaps",
           "mag_rate_changes", "mag_norm_reference_resets", "accel_wrong_sensor",
           "accel_zero", "accel_clock_resets", "gyro_wrong_sensor", "gyro_clock_resets",
-          "heading_withheld_field")
+          "heading_withheld_field", "mag_two_sources")
 
 #: Oldest gyro sample (s before a raw sample) the gyro filter propagates with.
 GYRO_MAX_GAP_S = 1.0
@@ -125,6 +128,9 @@ class VehicleCounters:
     gyro_wrong_sensor: int = 0
     gyro_clock_resets: int = 0
     heading_withheld_field: int = 0
+    mag_two_sources: int = 0
+    # raw samples not folded into the estimator while two sources were flagged
+    mag_not_estimated_two_sources: int = 0
 
     def faults(self) -> dict[str, int]:
         """The sample-check counters (the status's ``faults``)."""
@@ -177,6 +183,8 @@ class VehicleSettings:
     mount: tuple[tuple[float, ...], ...] = _IDENTITY
     #: The same for accelerometer and gyro values (``service.imu_mount``).
     imu_mount: tuple[tuple[float, ...], ...] = _IDENTITY
+    #: Operator confirmation of large calibration moves (``[persistence]``).
+    persistence: PersistenceSection = PersistenceSection()
 
 
 class VehiclePipeline:
@@ -199,6 +207,7 @@ class VehiclePipeline:
         self.counters: dict[str, int] = {
             "mag_in": 0, "accel_in": 0, "gyro_in": 0, "headings_out": 0, "level_assumed": 0,
             "persisted": 0, "persist_failures": 0, "mag_out_of_order": 0,
+            "mag_not_estimated_two_sources": 0,
         }
         self.faults: dict[str, int] = dict.fromkeys(FAULTS, 0)
         #: Why the last refused raw sample was refused (a key of faults).
@@ -216,6 +225,7 @@ class VehiclePipeline:
         self._norm_seed: list[float] = []
         self._implausible_run = 0
         self._ratio2 = ck.max_norm_ratio ** 2
+        self._two_sources_freeze = ck.two_sources_freeze and ck.two_sources_events > 0
         self._field_lo2 = (1.0 - min(ck.field_tolerance, 1.0)) ** 2
         self._field_hi2 = (1.0 + ck.field_tolerance) ** 2
         self._rate_n = 0  # sample-rate watch: intervals in the block, their sum
@@ -227,10 +237,14 @@ class VehiclePipeline:
         self._dirty = False
         self.warm_start_error: str | None = None
         initial = self._load()
-        self.estimator = OnlineCalibrator(
-            settings.estimator, field_strength=settings.field_strength, units=settings.units,
-            convention=settings.convention, initial=initial,
-        )
+        self.estimator = self._new_estimator(initial)
+        pers = settings.persistence
+        #: The persisted calibration, the one in force and a move held for an
+        #: operator (magsphere/confirmation.py).
+        self.guard = MoveGuard(initial, pers.confirm_move_above_deg,
+                               settings.estimator.reference_inclination_deg,
+                               pers.unconfirmed_in_force, settings.vehicle)
+        self.sources = SourceWatch(ck.two_sources_events, ck.two_sources_window)
         self._coef_of: Calibration | None = None  # the calibration self._coef is of
         self._coef: tuple[tuple[float, ...], tuple[float, ...]] = ((), ())
         self._published: Calibration | None = initial  # a warm start is not a change
@@ -260,10 +274,16 @@ class VehiclePipeline:
             log.info("%s: warm start from %s", self.settings.vehicle, path)
         return cal
 
+    def _new_estimator(self, initial: Calibration | None) -> OnlineCalibrator:
+        s = self.settings
+        return OnlineCalibrator(s.estimator, field_strength=s.field_strength, units=s.units,
+                                convention=s.convention, initial=initial)
+
     def persist_if_due(self) -> None:
-        """Write the calibration in force when it changed (retrying after failures)."""
+        """Write the calibration in force when it changed (retrying after failures);
+        a move held for an operator's confirmation is not written."""
         path = self.state_path
-        cal = self.estimator.calibration
+        cal = self.guard.to_persist
         if path is None or cal is None or not self._dirty or self._now() < self._persist_due_at:
             return
         try:
@@ -278,6 +298,39 @@ class VehiclePipeline:
         self._dirty = False
         self.persist_error = None
         self.counters["persisted"] += 1
+        self.guard.persisted_now(cal)
+
+    def confirm(self, action: str, want_id: int | None) -> dict:
+        """An operator's answer to a held calibration move (``action`` "accept" or
+        "reject"; ``want_id`` the pending id it answers, None: the one pending now).
+
+        Accepted: the held calibration goes in force and is persisted now. Rejected:
+        the persisted one is back in force and the estimator starts again from it
+        (as after a restart), so the refused information is not kept.
+        """
+        if action not in ("accept", "reject"):
+            return {"result": ConfirmOutcome.BAD_REQUEST.value,
+                    "message": "action must be accept or reject"}
+        g = self.guard
+        pending_id = g.pending_id
+        outcome = g.resolve(action == "accept", want_id)
+        if outcome is ConfirmOutcome.ACCEPTED:
+            self._dirty = True
+            self._persist_due_at = 0.0
+            self.persist_if_due()
+        elif outcome is ConfirmOutcome.REJECTED:
+            self._restart_estimator(g.persisted)
+        return {"result": outcome.value, "pending_id": pending_id,
+                "persisted": outcome is ConfirmOutcome.ACCEPTED and g.to_persist is None,
+                "persist_error": self.persist_error}
+
+    def _restart_estimator(self, initial: Calibration | None) -> None:
+        old = self.estimator
+        new: Any = self._new_estimator(initial)
+        if isinstance(old, DeferredEstimator):  # the service's estimator thread
+            new = old.thread.wrap(new)
+        self.estimator = new
+        self._published = new.calibration
 
     # ------------------------------------------------------ frames as they arrive
     def take_mag(self, s: MagSample, arrived_s: float) -> HeadingOutput | MagAnswer | None:
@@ -406,17 +459,25 @@ class VehiclePipeline:
         a sample check refused it (counted in faults, reason in last_fault)."""
         self.counters["mag_in"] += 1
         t, f = s.t_s, s.field
+        if self.sources.take(t, s.seq):
+            self.faults["mag_two_sources"] += 1
         fault = (self._check_sensor(s.sensor_id) or self._check_time(t, s.seq)
                  or self._check_value(t, f) or self._check_norm(f))
         if fault is not None:
             return self._refuse(fault)
         acc = self.accel.latest_not_newer(t, self.settings.pair_max_gap_s)  # the aligner's
         est = self.estimator
-        est.update(f, None if acc is None else acc.accel)
+        if self._two_sources_freeze and self.sources.flagged:
+            # an interleaved second publisher: nothing it sends may move the calibration
+            self.counters["mag_not_estimated_two_sources"] += 1
+        else:
+            est.update(f, None if acc is None else acc.accel)
         cal = est.calibration
         if cal is not self._published and cal is not None:
             self._published = cal
-            self._dirty = True
+            self.guard.propose(cal)  # in force and persisted, or held for an operator
+            self._dirty = self.guard.to_persist is not None
+        cal = self.guard.in_force
         out = self._heading(s, cal, acc)
         self.counters["headings_out"] += 1
         return out
@@ -528,8 +589,9 @@ class VehiclePipeline:
         return None if not self._dt_ref else 1.0 / self._dt_ref
 
     def calibration_changed(self) -> Calibration | None:
-        """The calibration in force if it changed since the last call, else None."""
-        cal = self.estimator.calibration
+        """The calibration in force if it changed since the last call, else None
+        (a move held for an operator's confirmation is not in force)."""
+        cal = self.guard.in_force
         if cal is not None and cal is not self._announced:
             self._announced = cal
             return cal
@@ -599,7 +661,7 @@ class VehiclePipeline:
     def status(self) -> dict:
         """Counters and state for the status message (JSON-ready)."""
         st = self.estimator.status
-        cal = self.estimator.calibration
+        cal = self.guard.in_force
         snap = self.snapshot()
         d = {
             "vehicle": self.settings.vehicle,
@@ -616,6 +678,11 @@ class VehiclePipeline:
             "mag_rate_hz": self.mag_rate_hz,
             "persist_error": self.persist_error,
             "warm_start_error": self.warm_start_error,
+            # two publishers interleaved on the raw key (checks.two_sources_*)
+            "two_sources": self.sources.flagged,
+            # how far the calibration in force moved from the persisted one, and a
+            # move held for an operator's confirmation ([persistence])
+            **self.guard.status(),
         }
         if self.filter is not None:
             d["gyro_filter"] = {"accepted": self.filter.accepted,

@@ -1,0 +1,211 @@
+"""Operator confirmation of a calibration that moved far from the persisted one.
+
+Issue 16, item 9: with the default (unauthenticated, loopback) configuration a
+second local peer publishing a plausible tumble with a shifted offset moved the
+accepted, *persisted* calibration and took the heading from 0.59 to 30 deg RMS,
+with nothing flagged. A calibration whose heading change against the persisted
+one (``online.calibration_move``, worst level heading) exceeds
+``[persistence] confirm_move_above_deg`` is therefore held: not persisted, and
+(unless ``unconfirmed_in_force``) not put in force, until an operator confirms it
+(the Zenoh query ``vehicle/ID/mag/confirm?action=accept``); ``action=reject``
+or a restart keeps the persisted one. The status shows the move in force and the
+pending one.
+
+A cold start (nothing persisted) has no reference: its first calibration is put
+in force and persisted as before. Moves below the threshold (refinements, slow
+drift) are persisted without asking.
+
+One function, :func:`decide`, makes every transition; :class:`MoveGuard` holds the
+calibrations and applies its decisions.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+from dataclasses import dataclass
+
+from magsphere.online.calibration_move import CalibrationMove, calibration_move
+from magsphere.online.types import Calibration
+
+log = logging.getLogger(__name__)
+
+
+class MoveState(enum.StrEnum):
+    """NONE: nothing waits for an operator. PENDING: a calibration that moved more
+    than the threshold from the persisted one waits for a confirmation."""
+
+    NONE = "none"
+    PENDING = "pending"
+
+
+class MoveReason(enum.StrEnum):
+    """Why the guard is in its state (the latest transition)."""
+
+    NOT_YET = "no_calibration_yet"
+    NO_REFERENCE = "no_reference"           # nothing persisted: the first one is trusted
+    CONFIRMATION_OFF = "confirmation_off"   # confirm_move_above_deg = 0
+    WITHIN_THRESHOLD = "within_threshold"
+    OVER_THRESHOLD = "over_threshold"
+    CONFIRMED = "confirmed_by_operator"
+    REJECTED = "rejected_by_operator"
+
+
+class MoveEvent(enum.StrEnum):
+    NEW_CALIBRATION = "new_calibration"  # the estimator put a new calibration in force
+    ACCEPT = "accept"                    # an operator's confirmation
+    REJECT = "reject"                    # an operator's refusal
+
+
+class ConfirmOutcome(enum.StrEnum):
+    """The answer to a confirm query (``result`` of its JSON reply)."""
+
+    ACCEPTED = "accepted"                # the pending calibration is in force, persisted
+    REJECTED = "rejected"                # the persisted calibration is back in force
+    NOTHING_PENDING = "nothing_pending"
+    STALE_ID = "stale_id"                # ``id`` names another pending move than the one now
+    BAD_REQUEST = "bad_request"          # no or unknown ``action``, bad ``id``
+    NOT_SERVED = "not_served"            # this service does not serve the vehicle
+    BUSY = "busy"                        # the processing loop did not answer in time
+
+
+@dataclass(frozen=True, slots=True)
+class MoveDecision:
+    """What to do with an event: the new state and reason, whether the candidate
+    goes in force, whether it may be persisted, whether it is held as pending."""
+
+    state: MoveState
+    reason: MoveReason
+    in_force: bool
+    persist: bool
+    hold: bool
+
+
+def decide(event: MoveEvent, state: MoveState, *, has_reference: bool,
+           move_deg: float | None, threshold_deg: float, pending_in_force: bool) -> MoveDecision:
+    """The transition of the guard for ``event``.
+
+    NEW_CALIBRATION: ``move_deg`` is the candidate's heading change against the
+    persisted calibration. ACCEPT / REJECT apply to the pending calibration (the
+    caller checks there is one).
+    """
+    none, pending = MoveState.NONE, MoveState.PENDING
+    if event is MoveEvent.ACCEPT:
+        return MoveDecision(none, MoveReason.CONFIRMED, True, True, False)
+    if event is MoveEvent.REJECT:
+        return MoveDecision(none, MoveReason.REJECTED, False, False, False)
+    if threshold_deg <= 0:
+        return MoveDecision(none, MoveReason.CONFIRMATION_OFF, True, True, False)
+    if not has_reference:
+        return MoveDecision(none, MoveReason.NO_REFERENCE, True, True, False)
+    assert move_deg is not None
+    if move_deg <= threshold_deg:
+        return MoveDecision(none, MoveReason.WITHIN_THRESHOLD, True, True, False)
+    return MoveDecision(pending, MoveReason.OVER_THRESHOLD, pending_in_force, False, True)
+
+
+class MoveGuard:
+    """The persisted calibration, the one in force and the pending one of a vehicle.
+
+    ``threshold_deg``: ``confirm_move_above_deg`` (0: off); ``inclination_deg``:
+    the reference inclination of the heading change; ``pending_in_force``:
+    ``unconfirmed_in_force``.
+    """
+
+    def __init__(self, persisted: Calibration | None, threshold_deg: float,
+                 inclination_deg: float, pending_in_force: bool, vehicle: str = "") -> None:
+        self.threshold_deg = threshold_deg
+        self.inclination_deg = inclination_deg
+        self.pending_in_force = pending_in_force
+        self.vehicle = vehicle
+        #: The last calibration written to (or loaded from) the state file.
+        self.persisted = persisted
+        #: The calibration headings are computed with and that is published.
+        self.in_force = persisted
+        #: The calibration allowed to be persisted next (None: nothing new to write).
+        self.to_persist: Calibration | None = None
+        self.pending: Calibration | None = None
+        self.pending_move: CalibrationMove | None = None
+        #: Counts the moves held so far; a confirm query may name it (``id``).
+        self.pending_id = 0
+        self.state = MoveState.NONE
+        self.reason = MoveReason.NOT_YET if persisted is None else MoveReason.WITHIN_THRESHOLD
+        self.held = 0        # calibrations held for a confirmation
+        self.confirmed = 0   # confirmations
+        self.rejected = 0    # refusals
+
+    def move(self, cal: Calibration | None) -> CalibrationMove | None:
+        """The move of ``cal`` from the persisted calibration (None without both)."""
+        if cal is None or self.persisted is None:
+            return None
+        return calibration_move(self.persisted, cal, self.inclination_deg)
+
+    def propose(self, cal: Calibration) -> None:
+        """The estimator put ``cal`` in force."""
+        mv = self.move(cal) if self.threshold_deg > 0 else None
+        d = decide(MoveEvent.NEW_CALIBRATION, self.state, has_reference=self.persisted is not None,
+                   move_deg=None if mv is None else mv.heading_change_deg,
+                   threshold_deg=self.threshold_deg, pending_in_force=self.pending_in_force)
+        if d.hold:
+            if self.state is not MoveState.PENDING:
+                self.held += 1
+                self.pending_id += 1
+                log.warning("%s: calibration moved %.1f deg of heading (offset %.2f %s, %.1f %% "
+                            "of F) from the persisted one: held for an operator's confirmation "
+                            "(id %d)", self.vehicle, mv.heading_change_deg, mv.offset_change,
+                            mv.units, mv.offset_change_pct, self.pending_id)
+            self.pending, self.pending_move = cal, mv
+        else:
+            self.pending, self.pending_move = None, None
+        if d.in_force:
+            self.in_force = cal
+        if d.persist:
+            self.to_persist = cal
+        self.state, self.reason = d.state, d.reason
+
+    def resolve(self, accept: bool, want_id: int | None) -> ConfirmOutcome:
+        """An operator's answer to the pending move."""
+        if self.pending is None:
+            return ConfirmOutcome.NOTHING_PENDING
+        if want_id is not None and want_id != self.pending_id:
+            return ConfirmOutcome.STALE_ID
+        d = decide(MoveEvent.ACCEPT if accept else MoveEvent.REJECT, self.state,
+                   has_reference=True, move_deg=None, threshold_deg=self.threshold_deg,
+                   pending_in_force=self.pending_in_force)
+        cal, mv = self.pending, self.pending_move
+        self.pending, self.pending_move = None, None
+        self.state, self.reason = d.state, d.reason
+        if d.in_force:
+            self.in_force = cal
+        else:  # refused: the persisted one is back in force
+            self.in_force = self.persisted
+        if d.persist:
+            self.to_persist = cal
+        if accept:
+            self.confirmed += 1
+        else:
+            self.rejected += 1
+        log.warning("%s: operator %s the calibration move %d (%.1f deg of heading)",
+                    self.vehicle, "confirmed" if accept else "rejected", self.pending_id,
+                    mv.heading_change_deg if mv is not None else float("nan"))
+        return ConfirmOutcome.ACCEPTED if accept else ConfirmOutcome.REJECTED
+
+    def persisted_now(self, cal: Calibration) -> None:
+        """``cal`` was written to the state file."""
+        self.persisted = cal
+        if self.to_persist is cal:
+            self.to_persist = None
+
+    def status(self) -> dict:
+        """The status's ``calibration_move`` and ``confirmation`` (JSON-ready)."""
+        mv = self.move(self.in_force)
+        return {
+            "calibration_move": None if mv is None else mv.as_dict(),
+            "confirmation": {
+                "state": self.state.value, "reason": self.reason.value,
+                "threshold_deg": self.threshold_deg, "pending_id": self.pending_id,
+                "pending_move": None if self.pending_move is None else self.pending_move.as_dict(),
+                "pending_in_force": self.pending_in_force,
+                "held": self.held, "confirmed": self.confirmed, "rejected": self.rejected,
+            },
+        }
