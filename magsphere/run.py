@@ -29,6 +29,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--vehicle", metavar="ID", help="vehicle id in the keys ('*' = fleet)")
     p.add_argument("--listen", action="append", metavar="ENDPOINT",
                    help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    p.add_argument("--insecure-listen", action="store_true", default=None,
+                   help="listen on a non-loopback address without authentication all the same "
+                        "([zenoh] allow_unauthenticated_remote = true): anyone who reaches the "
+                        "port may publish raw frames and read every output")
     p.add_argument("--connect", action="append", metavar="ENDPOINT",
                    help="Zenoh endpoint to connect to (repeatable)")
     p.add_argument("--state-dir", metavar="DIR", help="where the calibration is persisted")
@@ -59,7 +63,7 @@ def main(args: argparse.Namespace) -> int:
                           listen=args.listen, connect=args.connect, state_dir=args.state_dir,
                           encoding=args.encoding, field_strength=args.field_strength,
                           shard=args.shard, instance_id=args.instance_id,
-                          ros2=args.ros2)
+                          ros2=args.ros2, insecure_listen=args.insecure_listen)
     except (ConfigError, ValueError) as exc:
         sys.stderr.write(f"magsphere run: {exc}\n")
         return 2

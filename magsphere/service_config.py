@@ -617,6 +617,7 @@ def apply_flags(
     shard: bool | None = None,
     instance_id: str | None = None,
     ros2: bool | None = None,
+    insecure_listen: bool | None = None,
 ) -> ServiceConfig:
     """Command-line flags over the file (only the flags given)."""
     svc, zen = cfg.service, cfg.zenoh
@@ -634,6 +635,8 @@ def apply_flags(
         zen_changes["listen"] = tuple(listen)
     if connect:
         zen_changes["connect"] = tuple(connect)
+    if insecure_listen:
+        zen_changes["allow_unauthenticated_remote"] = True
     fleet_changes: dict[str, Any] = {}
     if shard:
         fleet_changes["shard"] = True

@@ -349,7 +349,7 @@ def _check_effective_listen(conf: zenoh.Config, mode: str,
                     "every output. Listen on loopback (tcp/127.0.0.1:7447), or give a Zenoh "
                     "config_file with user/password (configs/zenoh-auth.json5) or mutual TLS "
                     "(configs/zenoh-mtls.json5), or set zenoh.allow_unauthenticated_remote = "
-                    "true to accept the risk"
+                    "true (magsphere run --insecure-listen) to accept the risk"
                 )
             log.warning("Zenoh listens on %s WITHOUT authentication "
                         "(allow_unauthenticated_remote = true)", ep)
