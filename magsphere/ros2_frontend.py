@@ -42,8 +42,8 @@ from magsphere.service import Frame, Service
 from magsphere.service_config import ServiceConfig, ZenohSection
 from magsphere.transport import ros2
 from magsphere.transport.ros2_node import Ros2Node
-from magsphere.transport.zenoh_io import ZenohLink, ZenohSettings
-from magsphere.zenoh_frontend import MATCHING_RECHECK_S, zenoh_settings
+from magsphere.transport.zenoh_io import ZenohLink, ZenohSettings, key_for
+from magsphere.zenoh_frontend import MATCHING_RECHECK_S, confirm_handler, zenoh_settings
 
 log = logging.getLogger(__name__)
 
@@ -128,6 +128,11 @@ class Ros2Frontend:
         if self._want_accel or self._want_gyro:
             node.subscribe(r.topic("imu_topic"), ros2.IMU, q_in, self._on_imu,
                            self._dropper("accel"))
+        # the operator's confirmation of held calibration moves: the native key, on the
+        # same Zenoh session (ROS 2 has no such service in this node)
+        keys = self.cfg.zenoh.keys
+        self.link.queryable(key_for(keys.confirm, self.vehicle),
+                            confirm_handler(self.service, keys.confirm, self.vehicle))
         log.info("ROS 2 node %s (domain %d, zid %s): %s, %s in; %s, %s, %s out",
                  node.fully_qualified_name, r.domain_id, node.info.zid, r.topic("mag_topic"),
                  r.topic("imu_topic"), r.topic("calibrated_topic"), r.topic("heading_topic"),

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import collections
 import concurrent.futures
+import dataclasses
 import logging
 import math
 import queue
@@ -124,6 +125,14 @@ class Service:
             # CAN always carries the accelerometer frames; Zenoh when subscribed
             expect_accel=cfg.zenoh.accel if svc.transport == "zenoh" else True)
         self._last_status = clock()
+        self._persistence = cfg.persistence
+        if svc.transport == "can" and not cfg.ros2.enabled and (
+                cfg.persistence.confirm_move_above_deg > 0):
+            # CAN has no query an operator could confirm a held move with (and no
+            # unauthenticated peer: a node on the bus is wired in): moves are persisted
+            log.info("CAN transport: calibration moves are persisted without an operator's "
+                     "confirmation (persistence.confirm_move_above_deg needs Zenoh)")
+            self._persistence = dataclasses.replace(cfg.persistence, confirm_move_above_deg=0.0)
         self._status_round: collections.deque[str] = collections.deque()
         # vehicles that held raw samples (release_due asks them), and the earliest
         # time (monotonic s) one of their waits runs out: never later than that
@@ -194,7 +203,7 @@ class Service:
             gyro=self.cfg.gyro if svc.gyro_fusion else None,
             declination_deg=self.declination_deg, pair_max_gap_s=svc.pair_max_gap_s,
             checks=self.cfg.checks, alignment=self._alignment, mount=svc.mount,
-            imu_mount=svc.imu_mount, persistence=self.cfg.persistence,
+            imu_mount=svc.imu_mount, persistence=self._persistence,
         )
         p = VehiclePipeline(settings, now=self.clock)
         if self.estimator_thread is not None:

@@ -41,6 +41,34 @@ def zenoh_settings(cfg: ServiceConfig) -> ZenohSettings:
     )
 
 
+def confirm_handler(service: Service, template: str, vehicle: str | None):
+    """The handler of the confirm queryable (``[zenoh.keys] confirm``): ``get
+    vehicle/ID/mag/confirm?action=accept|reject[;id=N]``, an operator's answer to a
+    held calibration move ([persistence]). The reply is JSON with ``result`` (a
+    magsphere.confirmation.ConfirmOutcome). ``vehicle``: the one served, None for a
+    fleet (the id is read from the key). Runs on a Zenoh thread and waits for the
+    processing thread to apply the answer (Service.confirm)."""
+
+    def handler(query_key: str, params: dict[str, str]):
+        vid = vehicle if vehicle is not None else vehicle_from_key(query_key, template)
+        action = params.get("action", "")
+        raw_id = params.get("id")
+        want = (int(raw_id) if raw_id is not None and raw_id.isascii() and raw_id.isdigit()
+                and len(raw_id) <= 12 else None)
+        if vid is None or not vehicle_id.is_valid(vid):
+            reply = {"result": ConfirmOutcome.BAD_REQUEST.value, "message": "no vehicle id"}
+        elif raw_id is not None and want is None:
+            reply = {"vehicle": vid, "result": ConfirmOutcome.BAD_REQUEST.value,
+                     "message": "id must be the pending_id of the status"}
+        else:
+            reply = service.confirm(vid, action, want)
+        log.warning("confirm query on %s (action %s): %s", vehicle_id.shown(query_key),
+                    vehicle_id.shown(action), reply.get("result"))
+        return wire.status_to_json(reply), wire.ENCODING_JSON
+
+    return handler
+
+
 class ZenohFrontend:
     """Feeds a :class:`Service` from Zenoh and publishes its outputs (a Sink)."""
 
@@ -84,7 +112,8 @@ class ZenohFrontend:
                 declare_keys=2 * self.cfg.service.max_vehicles,
                 accept=shard.accept(template) if shard is not None else None))
         self._queryable = self.link.queryable(key_for(self.keys.calibration, vid), self._on_query)
-        self._confirm_q = self.link.queryable(key_for(self.keys.confirm, vid), self._on_confirm)
+        self.link.queryable(key_for(self.keys.confirm, vid), confirm_handler(
+            self.service, self.keys.confirm, None if self.fleet else self.cfg.service.vehicle))
         if not self.fleet:
             self._alive(self.cfg.service.vehicle)
         if shard is not None:
@@ -129,29 +158,6 @@ class ZenohFrontend:
         if rec is None:
             return None
         return rec, wire.ENCODING_JSON
-
-    def _on_confirm(self, query_key: str, params: dict[str, str]):
-        """``get vehicle/ID/mag/confirm?action=accept|reject[;id=N]``: an operator's
-        answer to a held calibration move ([persistence]); the reply is JSON with
-        ``result`` (magsphere.confirmation.ConfirmOutcome). Runs on a Zenoh thread
-        and waits for the processing thread to apply it."""
-        vid = vehicle_from_key(query_key, self.keys.confirm) if self.fleet else (
-            self.cfg.service.vehicle)
-        if vid is None or not vehicle_id.is_valid(vid):
-            reply = {"result": ConfirmOutcome.BAD_REQUEST.value, "message": "no vehicle id"}
-        else:
-            action = params.get("action", "")
-            raw_id = params.get("id")
-            want = int(raw_id) if raw_id is not None and raw_id.isascii() and raw_id.isdigit() \
-                and len(raw_id) <= 12 else None
-            if raw_id is not None and want is None:
-                reply = {"vehicle": vid, "result": ConfirmOutcome.BAD_REQUEST.value,
-                         "message": "id must be the pending_id of the status"}
-            else:
-                reply = self.service.confirm(vid, action, want)
-        log.warning("confirm query on %s (action %s): %s", vehicle_id.shown(query_key),
-                    vehicle_id.shown(params.get("action", "")), reply.get("result"))
-        return wire.status_to_json(reply), wire.ENCODING_JSON
 
     def _alive(self, vehicle: str) -> None:
         if vehicle not in self._tokens:

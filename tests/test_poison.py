@@ -345,3 +345,12 @@ def test_insecure_listen_flag_is_the_explicit_opt_in(tmp_path):
     cfg = apply_flags(ServiceConfig(), listen=args.listen, insecure_listen=args.insecure_listen)
     assert cfg.zenoh.allow_unauthenticated_remote
     make_config(zenoh_settings(cfg))  # accepted (with a warning)
+
+
+def test_over_can_moves_are_persisted_without_asking(tmp_path):
+    """CAN has no query to confirm with: the service turns the confirmation off."""
+    base = dict(vehicle="v1", state_dir=str(tmp_path), field_strength=F, estimator_thread=False)
+    can = Service(ServiceConfig(service=ServiceSection(transport="can", **base)))
+    assert can.vehicle("v1").guard.threshold_deg == 0.0
+    zen = Service(ServiceConfig(service=ServiceSection(**base)))
+    assert zen.vehicle("v1").guard.threshold_deg == 5.0
