@@ -1,7 +1,8 @@
 """Calibration poisoning (issue 16, item 9): what a second publisher on the raw key
 does to the genuine heading, with and without the operator confirmation.
 
-Per seed: a genuine calibration is persisted (1500-sample tumble), a vehicle
+Per seed: a genuine calibration is persisted (4000-sample tumble: past
+``confirm_after_samples``), a vehicle
 pipeline warm-starts from it, 1000 genuine tumble samples go through it
 ("before"), then the poisoner's 3000-sample tumble with the offset shifted by
 ``SHIFT_REL`` F (the sensor silent), then 1000 genuine samples again ("after").
@@ -63,7 +64,7 @@ def _rms(outs, rec) -> tuple[float, int]:
 def run_seed(seed: int, threshold_deg: float) -> dict:
     rng = np.random.default_rng(seed)
     dist = sim.Distortion.random(rng, F_UT)
-    fit = sim.tumble(1500, rng, distortion=dist)
+    fit = sim.tumble(4000, rng, distortion=dist)
     est = OnlineCalibrator(field_strength=F_UT)
     est.update_many(fit.raw, fit.accel)
     est.finish()

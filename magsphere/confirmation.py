@@ -13,7 +13,10 @@ pending one.
 
 A cold start (nothing persisted) has no reference: its first calibration is put
 in force and persisted as before. Moves below the threshold (refinements, slow
-drift) are persisted without asking.
+drift) are persisted without asking; the threshold grows with the two
+calibrations' own heading uncertainty (``confirm_sigmas``), and a young persisted
+calibration (under ``confirm_after_samples``) is replaced by one resting on twice
+its samples (:func:`better_informed`).
 
 One function, :func:`decide`, makes every transition; :class:`MoveGuard` holds the
 calibrations and applies its decisions.
@@ -23,6 +26,7 @@ from __future__ import annotations
 
 import enum
 import logging
+import math
 from dataclasses import dataclass
 
 from magsphere.online.calibration_move import CalibrationMove, calibration_move
@@ -46,6 +50,7 @@ class MoveReason(enum.StrEnum):
     NO_REFERENCE = "no_reference"           # nothing persisted: the first one is trusted
     CONFIRMATION_OFF = "confirmation_off"   # confirm_move_above_deg = 0
     WITHIN_THRESHOLD = "within_threshold"
+    BETTER_INFORMED = "better_informed"     # replaces a young persisted calibration
     OVER_THRESHOLD = "over_threshold"
     CONFIRMED = "confirmed_by_operator"
     REJECTED = "rejected_by_operator"
@@ -82,12 +87,14 @@ class MoveDecision:
 
 
 def decide(event: MoveEvent, state: MoveState, *, has_reference: bool,
-           move_deg: float | None, threshold_deg: float, pending_in_force: bool) -> MoveDecision:
+           move_deg: float | None, threshold_deg: float, pending_in_force: bool,
+           better_informed: bool = False) -> MoveDecision:
     """The transition of the guard for ``event``.
 
     NEW_CALIBRATION: ``move_deg`` is the candidate's heading change against the
-    persisted calibration. ACCEPT / REJECT apply to the pending calibration (the
-    caller checks there is one).
+    persisted calibration; ``better_informed``: the persisted one is young and the
+    candidate rests on clearly more samples (:func:`better_informed`).
+    ACCEPT / REJECT apply to the pending calibration (the caller checks there is one).
     """
     none, pending = MoveState.NONE, MoveState.PENDING
     if event is MoveEvent.ACCEPT:
@@ -101,7 +108,30 @@ def decide(event: MoveEvent, state: MoveState, *, has_reference: bool,
     assert move_deg is not None
     if move_deg <= threshold_deg:
         return MoveDecision(none, MoveReason.WITHIN_THRESHOLD, True, True, False)
+    if better_informed:
+        return MoveDecision(none, MoveReason.BETTER_INFORMED, True, True, False)
     return MoveDecision(pending, MoveReason.OVER_THRESHOLD, pending_in_force, False, True)
+
+
+#: A young persisted calibration is replaced without asking by one resting on at
+#: least this many times its samples.
+YOUNG_SAMPLE_GAIN = 2.0
+
+
+def better_informed(persisted: Calibration, new: Calibration, young_samples: int) -> bool:
+    """``persisted`` is young (``quality.samples`` below ``young_samples``) and
+    ``new`` rests on at least YOUNG_SAMPLE_GAIN times its samples.
+
+    The first acceptance of a cold start (a few hundred samples of a level drive)
+    is often followed by a better fit that moves the heading by more than the
+    threshold (seen in simulated drives: a first plane fit 12 deg off while
+    claiming 0.5 deg). Holding that would keep the weak one in force until an
+    operator acts, so it is persisted as it comes. A persisted calibration that
+    rests on ``young_samples`` or more is never replaced this way, however many
+    samples a stream brings: a poisoner's move against it is held.
+    """
+    n = persisted.quality.samples
+    return n < young_samples and new.quality.samples >= YOUNG_SAMPLE_GAIN * n
 
 
 class MoveGuard:
@@ -109,12 +139,16 @@ class MoveGuard:
 
     ``threshold_deg``: ``confirm_move_above_deg`` (0: off); ``inclination_deg``:
     the reference inclination of the heading change; ``pending_in_force``:
-    ``unconfirmed_in_force``.
+    ``unconfirmed_in_force``; ``young_samples``: ``confirm_after_samples``;
+    ``sigmas``: ``confirm_sigmas``.
     """
 
     def __init__(self, persisted: Calibration | None, threshold_deg: float,
-                 inclination_deg: float, pending_in_force: bool, vehicle: str = "") -> None:
+                 inclination_deg: float, pending_in_force: bool, vehicle: str = "",
+                 young_samples: int = 3000, sigmas: float = 4.0) -> None:
         self.threshold_deg = threshold_deg
+        self.young_samples = young_samples
+        self.sigmas = sigmas
         self.inclination_deg = inclination_deg
         self.pending_in_force = pending_in_force
         self.vehicle = vehicle
@@ -126,6 +160,8 @@ class MoveGuard:
         self.to_persist: Calibration | None = None
         self.pending: Calibration | None = None
         self.pending_move: CalibrationMove | None = None
+        #: The threshold the pending move exceeded (deg; see threshold_for).
+        self.pending_threshold_deg: float | None = None
         #: Counts the moves held so far; a confirm query may name it (``id``).
         self.pending_id = 0
         self.state = MoveState.NONE
@@ -140,12 +176,27 @@ class MoveGuard:
             return None
         return calibration_move(self.persisted, cal, self.inclination_deg)
 
+    def threshold_for(self, cal: Calibration) -> float:
+        """The heading change (deg) above which ``cal`` is held: the configured one
+        plus ``sigmas`` times the combined heading uncertainty of the persisted
+        calibration and ``cal`` (a move their own uncertainty explains is a
+        refinement: a weak first fit is followed by a better one). 0: off."""
+        if self.threshold_deg <= 0 or self.persisted is None:
+            return self.threshold_deg
+        s_old = self.persisted.heading_uncertainty_deg or 0.0
+        s_new = cal.heading_uncertainty_deg or 0.0
+        return self.threshold_deg + self.sigmas * math.hypot(s_old, s_new)
+
     def propose(self, cal: Calibration) -> None:
         """The estimator put ``cal`` in force."""
         mv = self.move(cal) if self.threshold_deg > 0 else None
-        d = decide(MoveEvent.NEW_CALIBRATION, self.state, has_reference=self.persisted is not None,
+        ref = self.persisted
+        limit = self.threshold_for(cal)
+        d = decide(MoveEvent.NEW_CALIBRATION, self.state, has_reference=ref is not None,
                    move_deg=None if mv is None else mv.heading_change_deg,
-                   threshold_deg=self.threshold_deg, pending_in_force=self.pending_in_force)
+                   threshold_deg=limit, pending_in_force=self.pending_in_force,
+                   better_informed=ref is not None and better_informed(
+                       ref, cal, self.young_samples))
         if d.hold:
             if self.state is not MoveState.PENDING:
                 self.held += 1
@@ -154,9 +205,9 @@ class MoveGuard:
                             "of F) from the persisted one: held for an operator's confirmation "
                             "(id %d)", self.vehicle, mv.heading_change_deg, mv.offset_change,
                             mv.units, mv.offset_change_pct, self.pending_id)
-            self.pending, self.pending_move = cal, mv
+            self.pending, self.pending_move, self.pending_threshold_deg = cal, mv, limit
         else:
-            self.pending, self.pending_move = None, None
+            self.pending, self.pending_move, self.pending_threshold_deg = None, None, None
         if d.in_force:
             self.in_force = cal
         if d.persist:
@@ -173,7 +224,7 @@ class MoveGuard:
                    has_reference=True, move_deg=None, threshold_deg=self.threshold_deg,
                    pending_in_force=self.pending_in_force)
         cal, mv = self.pending, self.pending_move
-        self.pending, self.pending_move = None, None
+        self.pending, self.pending_move, self.pending_threshold_deg = None, None, None
         self.state, self.reason = d.state, d.reason
         if d.in_force:
             self.in_force = cal
@@ -205,6 +256,7 @@ class MoveGuard:
                 "state": self.state.value, "reason": self.reason.value,
                 "threshold_deg": self.threshold_deg, "pending_id": self.pending_id,
                 "pending_move": None if self.pending_move is None else self.pending_move.as_dict(),
+                "pending_threshold_deg": self.pending_threshold_deg,
                 "pending_in_force": self.pending_in_force,
                 "held": self.held, "confirmed": self.confirmed, "rejected": self.rejected,
             },

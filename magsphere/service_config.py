@@ -317,8 +317,27 @@ class PersistenceSection:
     #: A held calibration is put in force (headings computed with it, flagged in
     #: the status) instead of keeping the persisted one until it is confirmed.
     unconfirmed_in_force: bool = False
+    #: A persisted calibration resting on fewer samples than this (its
+    #: ``quality.samples``; 3000 = 60 s at 50 Hz) is young: a new one with twice its
+    #: samples replaces it without asking whatever it moves (a cold start's first
+    #: fit is often degrees off). From this many on, every larger move is held.
+    #: 0 = never young. >= 0.
+    confirm_after_samples: int = 3000
+    #: The threshold grows by this many times the combined 1-sigma heading
+    #: uncertainty (deg) of the persisted and the new calibration: a move their own
+    #: uncertainty explains is a refinement (the worst heading of a sinusoidal
+    #: error is about 1.4 times its RMS; 4 is about 3 sigma of it). A poisoner's
+    #: move against a well-informed calibration (sigma 0.02 deg) meets the threshold
+    #: almost as configured. >= 0.
+    confirm_sigmas: float = 4.0
 
     def __post_init__(self) -> None:
+        c = self.confirm_sigmas
+        if not (isinstance(c, (int, float)) and math.isfinite(c) and 0 <= c <= 100):
+            raise ConfigError(f"persistence.confirm_sigmas: must be in [0, 100], got {c!r}")
+        if self.confirm_after_samples < 0:
+            raise ConfigError(f"persistence.confirm_after_samples: must be >= 0, got "
+                              f"{self.confirm_after_samples!r}")
         v = self.confirm_move_above_deg
         if not (isinstance(v, (int, float)) and math.isfinite(v) and 0 <= v <= 180):
             raise ConfigError(f"persistence.confirm_move_above_deg: must be in [0, 180] deg, "

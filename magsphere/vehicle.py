@@ -243,7 +243,8 @@ class VehiclePipeline:
         #: operator (magsphere/confirmation.py).
         self.guard = MoveGuard(initial, pers.confirm_move_above_deg,
                                settings.estimator.reference_inclination_deg,
-                               pers.unconfirmed_in_force, settings.vehicle)
+                               pers.unconfirmed_in_force, settings.vehicle,
+                               pers.confirm_after_samples, pers.confirm_sigmas)
         self.sources = SourceWatch(ck.two_sources_events, ck.two_sources_window)
         self._coef_of: Calibration | None = None  # the calibration self._coef is of
         self._coef: tuple[tuple[float, ...], tuple[float, ...]] = ((), ())

@@ -13,12 +13,20 @@ import pytest
 from magsphere.online import OnlineCalibrator
 from magsphere.online.calibration_move import calibration_move
 from magsphere.online.config import EstimatorConfig
-from magsphere.online.types import AccelSample, Calibration, FitQuality, MagSample, SeedModel
+from magsphere.online.types import (
+    AccelSample,
+    Calibration,
+    FitModel,
+    FitQuality,
+    MagSample,
+    SeedModel,
+)
 
 from magsphere import sim
 from magsphere.confirmation import (
     ConfirmOutcome,
     MoveEvent,
+    MoveGuard,
     MoveReason,
     MoveState,
     decide,
@@ -38,10 +46,12 @@ F = 50.0
 SHIFT = np.array([0.3 * F, 0.0, 0.0])  # the poisoner's offset shift (raw units)
 
 
-def _cal(offset=(0.0, 0.0, 0.0), matrix=None) -> Calibration:
+def _cal(offset=(0.0, 0.0, 0.0), matrix=None, *, model=FitModel.ELLIPSOID, coverage=1.0,
+         sigma=0.02, samples=5000) -> Calibration:
     matrix = np.eye(3) if matrix is None else matrix
-    return Calibration(offset, matrix, F, "uT", "symmetric",
-                       SeedModel(1, 1, 1, 0, 0, 0), FitQuality(1000, 1.0, 0.01, 2.0, True))
+    return Calibration(offset, matrix, F, "uT", "symmetric", SeedModel(1, 1, 1, 0, 0, 0),
+                       FitQuality(samples, coverage, 0.01, 2.0, True), model=model,
+                       heading_uncertainty_deg=sigma)
 
 
 # ------------------------------------------------------------- the move figures
@@ -85,10 +95,45 @@ def test_decide_every_transition():
     assert (d.state, d.reason, d.persist) == (none, MoveReason.NO_REFERENCE, True)
     d = decide(MoveEvent.NEW_CALIBRATION, none, move_deg=90.0, **{**kw, "threshold_deg": 0.0})
     assert (d.reason, d.persist) == (MoveReason.CONFIRMATION_OFF, True)
+    d = decide(MoveEvent.NEW_CALIBRATION, none, move_deg=40.0, better_informed=True, **kw)
+    assert (d.state, d.reason, d.in_force, d.persist) == (
+        none, MoveReason.BETTER_INFORMED, True, True)
     d = decide(MoveEvent.ACCEPT, pending, move_deg=None, **kw)
     assert (d.state, d.reason, d.in_force, d.persist) == (none, MoveReason.CONFIRMED, True, True)
     d = decide(MoveEvent.REJECT, pending, move_deg=None, **kw)
     assert (d.state, d.reason, d.in_force, d.persist) == (none, MoveReason.REJECTED, False, False)
+
+
+def test_a_young_or_uncertain_persisted_calibration_may_be_refined_without_asking():
+    """Seen in simulated level drives: a first plane fit (775 samples, sigma 0.54 deg)
+    followed by one 12 deg away (2400 samples); another (sigma 1.1 deg) by one 5.6
+    deg away (sigma 0.8). Refinements, not held. A mature calibration (>= 3000
+    samples, sigma 0.02 deg) is protected whatever a stream brings."""
+    plane = dict(model=FitModel.PLANE, coverage=0.125)
+    # a move the two uncertainties explain
+    shift = (3.0, 0.0, 0.0)  # asin(3 / 25): 6.9 deg of heading
+    uncertain = _cal(sigma=1.1, **plane)
+    g = MoveGuard(uncertain, 5.0, 60.0, False)
+    new = _cal(shift, sigma=0.8, **plane)
+    assert g.threshold_for(new) == pytest.approx(5.0 + 4.0 * math.hypot(1.1, 0.8))
+    g.propose(new)
+    assert g.state is MoveState.NONE and g.reason is MoveReason.WITHIN_THRESHOLD
+    g = MoveGuard(uncertain, 5.0, 60.0, False, sigmas=0.0)  # confirm_sigmas = 0: held
+    g.propose(new)
+    assert g.state is MoveState.PENDING and g.in_force is uncertain and g.to_persist is None
+    # a young one (775 samples) replaced by one on twice its samples, whatever the move
+    far = (15.0, 0.0, 0.0)
+    young = _cal(sigma=0.54, samples=775, **plane)
+    g = MoveGuard(young, 5.0, 60.0, False)
+    g.propose(_cal(far, sigma=0.76, samples=1200, **plane))  # not yet twice: held
+    assert g.state is MoveState.PENDING
+    new = _cal(far, sigma=0.76, samples=2400, **plane)
+    g.propose(new)
+    assert g.reason is MoveReason.BETTER_INFORMED and g.to_persist is new and g.in_force is new
+    # a mature one: a poisoner's move is held however many samples it brings
+    g = MoveGuard(_cal(samples=3000), 5.0, 60.0, False)
+    g.propose(_cal(far, samples=10**6))
+    assert g.state is MoveState.PENDING and g.pending_threshold_deg < 5.2
 
 
 # ---------------------------------------------------------- pipeline: confirmation
@@ -96,7 +141,7 @@ def _genuine(tmp_path, seed=3):
     """A distortion, its calibration persisted in tmp_path, and a generator."""
     rng = np.random.default_rng(seed)
     dist = sim.Distortion.random(rng, F)
-    rec = sim.tumble(1500, rng, distortion=dist)
+    rec = sim.tumble(4000, rng, distortion=dist)  # mature: >= confirm_after_samples
     est = OnlineCalibrator(field_strength=F)
     est.update_many(rec.raw, rec.accel)
     est.finish()

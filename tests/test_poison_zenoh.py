@@ -123,7 +123,7 @@ class Peer:
 def _genuine(tmp_path: Path):
     rng = np.random.default_rng(21)
     dist = sim.Distortion.random(rng, F)
-    rec = sim.tumble(1500, rng, distortion=dist)
+    rec = sim.tumble(4000, rng, distortion=dist)
     est = OnlineCalibrator(field_strength=F)
     est.update_many(rec.raw, rec.accel)
     est.finish()
