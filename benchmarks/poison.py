@@ -12,6 +12,13 @@ published genuine headings against the simulated yaw (no rotation removed), how
 many were published (the field check withholds those whose |corrected| is off
 F), the held move's heading change, and whether the state file moved.
 
+Second table: legitimate cold starts must not be held for long. Per seed a
+pipeline with an empty state folder takes 3000 samples each of a level drive, a
+figure-8 and a tumble (one distortion), persisting as the service does (every
+100 samples); counted: the moves held, the longest hold (samples), and the
+drives that end with a move still held. Rows: the default rules, and a fixed
+threshold only (``confirm_sigmas = 0``, ``confirm_after_samples = 0``).
+
 Run from the repository root: ``python -m benchmarks.poison [--quick]``. A
 benchmark, not a test: nothing is asserted (tests/test_poison.py asserts the
 behaviour).
@@ -90,10 +97,34 @@ def run_seed(seed: int, threshold_deg: float) -> dict:
             "file_moved_pct": 100.0 * moved}
 
 
+def cold_start_drive(seed: int, pers: PersistenceSection) -> dict:
+    rng = np.random.default_rng(seed)
+    dist = sim.Distortion.random(rng, F_UT)
+    held_for, longest, t0, seq = 0, 0, 0.0, 0
+    with tempfile.TemporaryDirectory() as d:
+        p = VehiclePipeline(VehicleSettings(
+            vehicle="v1", state_dir=d, field_strength=F_UT, units="uT", convention="symmetric",
+            estimator=EstimatorConfig(), gyro=None, declination_deg=None, pair_max_gap_s=0.2,
+            persistence=pers))
+        for rec in (sim.level_drive(3000, rng, distortion=dist),
+                    sim.figure8(3000, rng, distortion=dist),
+                    sim.tumble(3000, rng, distortion=dist)):
+            for i in range(0, len(rec), 100):
+                part = rec.subset(np.arange(i, min(len(rec), i + 100)))
+                _feed(p, part, t0 + i / rec.rate_hz, seq + i)
+                p.persist_if_due()
+                held_for = held_for + len(part) if p.guard.pending is not None else 0
+                longest = max(longest, held_for)
+            t0 += len(rec) / rec.rate_hz + 1.0
+            seq += len(rec)
+        return {"held": p.guard.held, "longest": longest, "stuck": p.guard.pending is not None}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="2 seeds (CI)")
     ap.add_argument("--seeds", type=int, default=8)
+    ap.add_argument("--drives", type=int, default=20, help="seeds of the cold-start table")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.ERROR)  # the held-move warnings are expected here
     seeds = range(2 if args.quick else args.seeds)
@@ -117,6 +148,17 @@ def main(argv: list[str] | None = None) -> int:
                  "genuine RMS after (median)", "after (max)", "published after (median)",
                  "held (median heading change deg)", "state file moved (% of F, median)"],
                 rows))
+    print("\n#### Cold-start drives (level, figure-8, tumble; 3000 samples each)\n")
+    rows = []
+    for name, pers in (("default", PersistenceSection()),
+                       ("fixed threshold only", PersistenceSection(
+                           confirm_sigmas=0.0, confirm_after_samples=0))):
+        res = [cold_start_drive(20 + s, pers) for s in range(2 if args.quick else args.drives)]
+        rows.append([name, len(res), sum(r["held"] for r in res),
+                     sum(r["held"] > 0 for r in res), max(r["longest"] for r in res),
+                     sum(r["stuck"] for r in res)])
+    print(table(["rules", "drives", "moves held", "drives with a hold",
+                 "longest hold (samples)", "drives ending held"], rows))
     return 0
 
 
