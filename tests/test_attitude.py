@@ -271,7 +271,7 @@ BROAD = Path(__file__).resolve().parents[2] / "shared" / "data" / "broad_laidig2
 @pytest.mark.skipif(not BROAD.is_dir(), reason="BROAD data (../shared/data) not present")
 @pytest.mark.xfail(strict=True, reason=(
     "regressed by the correlated magnetometer weighting (branch broad): trial 30's "
-    "first 25 000 rows give 3.06 deg with the stage defaults (the full trial 5.4 deg "
+    "first 25 000 rows give 3.05 deg with the stage defaults (the full trial 5.4 deg "
     "with the BROAD settings, 2.48 before): the old filter flagged 85 % of the "
     "samples via the dip check and coasted; see docs/benchmarks.md"))
 def test_broad_magnet_trial_heading_beats_the_published_madgwick_figure():
