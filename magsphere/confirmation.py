@@ -166,6 +166,10 @@ class MoveGuard:
         self.pending_id = 0
         self.state = MoveState.NONE
         self.reason = MoveReason.NOT_YET if persisted is None else MoveReason.WITHIN_THRESHOLD
+        # (persisted, in force, their move): the status asks every period, a move
+        # costs 0.3 ms (360 headings) and changes only with one of the two
+        self._status_move: tuple[Calibration | None, Calibration | None,
+                                 CalibrationMove | None] = (None, None, None)
         self.held = 0        # calibrations held for a confirmation
         self.confirmed = 0   # confirmations
         self.rejected = 0    # refusals
@@ -249,7 +253,10 @@ class MoveGuard:
 
     def status(self) -> dict:
         """The status's ``calibration_move`` and ``confirmation`` (JSON-ready)."""
-        mv = self.move(self.in_force)
+        old, cur, mv = self._status_move
+        if old is not self.persisted or cur is not self.in_force:
+            mv = self.move(self.in_force)
+            self._status_move = (self.persisted, self.in_force, mv)
         return {
             "calibration_move": None if mv is None else mv.as_dict(),
             "confirmation": {
