@@ -343,9 +343,13 @@ def _from_record(rec: Any) -> Calibration:
     alignment = None
     if rec.get("alignment") is not None:
         al = rec["alignment"]
-        if not isinstance(al, dict) or "matrix" not in al:
-            raise _fail(RecordReason.NOT_OBJECT, "alignment must be an object with 'matrix'")
-        alignment = _vector(al, "matrix", (3, 3))
+        if not isinstance(al, dict) or ("matrix" not in al and "refused" not in al):
+            raise _fail(RecordReason.NOT_OBJECT,
+                        "alignment must be an object with 'matrix' (or 'refused')")
+        if "matrix" in al:
+            alignment = _vector(al, "matrix", (3, 3))
+        # else: an estimate the estimator refused (too large a misalignment; it says
+        # why): to_record writes it so, the calibration has no alignment
     validity = rec.get("validity")
     if validity is not None:
         if not isinstance(validity, dict):

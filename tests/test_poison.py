@@ -399,3 +399,23 @@ def test_over_can_moves_are_persisted_without_asking(tmp_path):
     assert can.vehicle("v1").guard.threshold_deg == 0.0
     zen = Service(ServiceConfig(service=ServiceSection(**base)))
     assert zen.vehicle("v1").guard.threshold_deg == 5.0
+
+
+def test_a_record_with_a_refused_alignment_estimate_loads_again(tmp_path):
+    """Found by the end-to-end poisoning run: the poisoner's calibration carried a
+    refused alignment estimate ({"refused": "misalignment ...", no matrix}); the
+    service persisted it and then could not load its own record."""
+    from magsphere.online.record import from_record, to_record
+
+    extra = {"alignment": {"rotation_deg": [30.0, 0.0, 0.0], "sigma_deg": [0.1, 0.1, 0.1],
+                           "samples": 900, "dip_deg": 60.0,
+                           "refused": "misalignment 30.0 deg > 10.0 deg: check the mount"}}
+    cal = Calibration((1.0, 2.0, 3.0), np.eye(3), F, "uT", "symmetric",
+                      SeedModel(1, 1, 1, 0, 0, 0), FitQuality(1000, 1.0, 0.01, 2.0, True),
+                      extra=extra)
+    path = str(tmp_path / "v.calibration.json")
+    save_calibration(path, cal)
+    back = load_calibration(path)
+    assert back.alignment is None and np.allclose(back.offset, cal.offset)
+    assert back.extra["alignment"]["refused"].startswith("misalignment")
+    assert from_record(to_record(back)).alignment is None
