@@ -343,9 +343,14 @@ def _from_record(rec: Any) -> Calibration:
     alignment = None
     if rec.get("alignment") is not None:
         al = rec["alignment"]
-        if not isinstance(al, dict) or "matrix" not in al:
+        if not isinstance(al, dict):
             raise _fail(RecordReason.NOT_OBJECT, "alignment must be an object with 'matrix'")
-        alignment = _vector(al, "matrix", (3, 3))
+        if "matrix" in al:
+            alignment = _vector(al, "matrix", (3, 3))
+        elif not isinstance(al.get("refused"), str):
+            # an estimate the fit refused is reported without a matrix (and not applied)
+            raise _fail(RecordReason.NOT_OBJECT, "alignment must be an object with 'matrix' "
+                        "(or, when the estimate was refused, 'refused' saying why)")
     validity = rec.get("validity")
     if validity is not None:
         if not isinstance(validity, dict):

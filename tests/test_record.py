@@ -52,3 +52,28 @@ def test_bad_records_are_refused_naming_the_key(cal, edit, key):
     edit(rec)
     with pytest.raises(CalibrationError, match=key):
         from_record(rec)
+
+
+def test_a_refused_alignment_is_written_and_read_back_without_a_matrix():
+    """A fit whose accelerometer alignment was refused (a misaligned mount) reports
+    the estimate without a matrix; the record it writes must load again (a warm
+    start or a confirmed calibration was refused as corrupt)."""
+    rng = np.random.default_rng(5)
+    tilt = sim.Distortion.random(rng, 50.0)
+    rec = sim.tumble(3000, rng, distortion=tilt)
+    # the accelerometer mounted 25 deg off the magnetometer about x
+    c, s = np.cos(np.radians(25.0)), np.sin(np.radians(25.0))
+    rot = np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+    est = OnlineCalibrator(field_strength=50.0)
+    est.update_many(rec.raw, np.asarray(rec.accel) @ rot.T)
+    est.finish()
+    cal = est.calibration
+    assert cal is not None and cal.alignment is None
+    assert "refused" in cal.extra["alignment"] and "matrix" not in cal.extra["alignment"]
+    back = from_record(json.loads(json.dumps(to_record(cal))))
+    assert back.alignment is None and "refused" in back.extra["alignment"]
+    assert np.allclose(back.offset, cal.offset)
+    broken = json.loads(json.dumps(to_record(cal)))
+    del broken["alignment"]["refused"]
+    with pytest.raises(CalibrationError, match="alignment"):
+        from_record(broken)
