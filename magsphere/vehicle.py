@@ -356,7 +356,7 @@ class VehiclePipeline:
         (``persist_lost``); it is never dropped silently."""
         self._persist_due_at = 0.0
         self.persist_if_due()
-        if not self._dirty or self.state_path is None or self.estimator.calibration is None:
+        if not self._dirty or self.state_path is None or self.guard.to_persist is None:
             return True
         self.counters["persist_lost"] += 1
         log.error("%s: the calibration in force was never persisted and is lost (last "
