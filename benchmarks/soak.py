@@ -96,7 +96,7 @@ def soak(hours: float, seed: int = 0, out=sys.stdout, service: bool = False,
     with tempfile.TemporaryDirectory(prefix="magsphere-soak-") as state:
         settings = VehicleSettings(
             vehicle="soak", state_dir=state, field_strength=F_UT, units="uT",
-            convention="symmetric", estimator=cfg, gyro=None, declination_deg=None,
+            convention="symmetric", estimator=cfg, use_gyro=False, declination_deg=None,
             pair_max_gap_s=0.2, checks=checks or ChecksSection())
         sink = _Outs()
         if service:

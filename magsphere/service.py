@@ -181,10 +181,12 @@ class Service:
             vehicle=vehicle_id, state_dir=svc.state_dir or None,
             field_strength=svc.field_strength or None, units=svc.units,
             convention=svc.convention, estimator=self.cfg.estimator,
-            gyro=self.cfg.gyro if svc.gyro_fusion else None,
+            use_gyro=svc.gyro_fusion,
             declination_deg=self.declination_deg, pair_max_gap_s=svc.pair_max_gap_s,
             checks=self.cfg.checks, alignment=self._alignment, mount=svc.mount,
-            imu_mount=svc.imu_mount,
+            imu_mount=svc.imu_mount, output=self.cfg.output.stage,
+            per_sample=self.cfg.output.per_sample,
+            fallback_calibration_sigma_deg=self.cfg.output.fallback_calibration_sigma_deg,
         )
         p = VehiclePipeline(settings, now=self.clock)
         if self.estimator_thread is not None:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
+import logging
 import math
 import os
 import tomllib
@@ -22,8 +23,10 @@ import numpy as np
 
 from magsphere import vehicle_id
 from magsphere.online.config import ConfigError, EstimatorConfig
-from magsphere.online.heading_filter import HeadingFilterConfig
+from magsphere.online.output_stage import OutputStageConfig
 from magsphere.settings import estimator_config_from_table, unknown_key
+
+log = logging.getLogger(__name__)
 
 ENCODINGS = ("json", "binary")
 TRANSPORTS = ("zenoh", "can")
@@ -63,7 +66,8 @@ class ServiceSection:
     queue_size: int = 10_000
     #: Most vehicles one process serves in fleet mode (more are counted, dropped).
     max_vehicles: int = 1000
-    #: Fuse a gyro stream with the magnetic heading (Kalman filter, table [gyro]).
+    #: Subscribe to the gyro stream and feed it to the output stage's attitude
+    #: filter (an error-state Kalman filter, ``[output.stage.attitude]``).
     gyro_fusion: bool = False
     #: Longest wait (s) of a raw sample for the accelerometer sample of its time when
     #: the streams arrive out of order (Zenoh delivers each key on its own thread);
@@ -433,6 +437,84 @@ class Ros2Section:
 
 
 @dataclass(frozen=True)
+class OutputSection:
+    """``[output]``: what every published heading carries (``online.output_stage``)."""
+
+    #: Per-sample output: every heading carries its own 1-sigma ``uncertainty_deg``,
+    #: the ``disturbed`` flag and the field covariance, from the output stage (with
+    #: service.gyro_fusion, its gyro-aided attitude filter). false: the calibration's
+    #: constant sigma, no flag and no gyro filter (cheaper, not honest off level).
+    per_sample: bool = True
+    #: 1-sigma heading error, deg, taken for a calibration whose record carries no
+    #: fit spread (older records, a foreign record): an isotropic field error of
+    #: F sin(sigma) per axis (``online.spread_record``), never a calibration taken
+    #: as exact. The record's own heading_uncertainty_deg is used when larger. > 0.
+    fallback_calibration_sigma_deg: float = 1.0
+    #: The stage's thresholds and noise figures (``[output.stage]``, with its
+    #: ``[output.stage.attitude]``).
+    stage: OutputStageConfig = field(default_factory=OutputStageConfig)
+
+    def __post_init__(self) -> None:
+        _positive("output.fallback_calibration_sigma_deg", self.fallback_calibration_sigma_deg)
+        if self.fallback_calibration_sigma_deg >= 90.0:
+            raise ConfigError(f"output.fallback_calibration_sigma_deg: must be < 90 deg, got "
+                              f"{self.fallback_calibration_sigma_deg!r}")
+
+
+#: Keys of the former ``[gyro]`` table (the heading filter the output stage's
+#: attitude filter replaced) that have an equivalent: (table path, key) under
+#: [output.stage]. The others have none and are ignored with a warning.
+_GYRO_KEYS_MAPPED = {
+    "bias_walk_rad_s": (("stage", "attitude"), "gyro_bias_walk_rad_s_rt_s"),
+    "initial_bias_sigma_rad_s": (("stage", "attitude"), "initial_bias_sigma_rad_s"),
+    "gate_sigmas": (("stage",), "innovation_gate_sigmas"),
+}
+_GYRO_KEYS_DROPPED = {
+    "gyro_noise_rad_s": "output.stage.attitude.gyro_noise_rad_s_rt_hz (a density: "
+                        "the per-sample sigma divided by sqrt(sample rate))",
+    "heading_noise_deg": "the per-sample sigma (from the fit's residuals)",
+    "max_rejections": "output.stage.max_coast_s (s)",
+}
+
+
+def _gyro_table_into_output(gyro: Any, output: Any, source: str) -> dict[str, Any]:
+    """The former ``[gyro]`` table's keys moved into the ``[output]`` table (CHANGELOG).
+
+    A key given under [output.stage] wins over its old name."""
+    if not isinstance(gyro, dict):
+        raise ConfigError(f"{source}: gyro: must be a table, got {type(gyro).__name__}")
+    if output is None:
+        output = {}
+    if not isinstance(output, dict):
+        return output  # refused with its own message by _from_table
+    out = {k: (dict(v) if isinstance(v, dict) else v) for k, v in output.items()}
+    names = list(_GYRO_KEYS_MAPPED) + list(_GYRO_KEYS_DROPPED)
+    for key, value in gyro.items():
+        if key in _GYRO_KEYS_DROPPED:
+            log.warning("%s: [gyro] %s is no longer used (the output stage replaced the "
+                        "heading filter); see %s", source, key, _GYRO_KEYS_DROPPED[key])
+            continue
+        if key not in _GYRO_KEYS_MAPPED:
+            raise unknown_key(f"{source}: gyro", key, names)
+        path, new = _GYRO_KEYS_MAPPED[key]
+        node = out
+        for part in path:
+            sub = node.get(part)
+            if sub is None:
+                sub = node[part] = {}
+            elif isinstance(sub, dict):
+                sub = node[part] = dict(sub)
+            else:
+                return out  # not a table: _from_table says so
+            node = sub
+        if new not in node:
+            node[new] = value
+            log.warning("%s: [gyro] %s is now [output.%s] %s", source, key,
+                        ".".join(path), new)
+    return out
+
+
+@dataclass(frozen=True)
 class ServiceConfig:
     """The whole configuration of ``magsphere run``."""
 
@@ -440,7 +522,7 @@ class ServiceConfig:
     location: LocationSection = field(default_factory=LocationSection)
     zenoh: ZenohSection = field(default_factory=ZenohSection)
     can: CanSection = field(default_factory=CanSection)
-    gyro: HeadingFilterConfig = field(default_factory=HeadingFilterConfig)
+    output: OutputSection = field(default_factory=lambda: OutputSection())
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     viz: VizSection = field(default_factory=VizSection)
     checks: ChecksSection = field(default_factory=ChecksSection)
@@ -522,6 +604,9 @@ def config_from_document(doc: dict[str, Any], source: str = "config") -> Service
     """ServiceConfig from a parsed TOML document (unknown tables/keys refused)."""
     sections = {f.name: f for f in fields(ServiceConfig)}
     values: dict[str, Any] = {}
+    if "gyro" in doc:  # the former heading filter's table (CHANGELOG: [gyro] -> [output])
+        doc = dict(doc)
+        doc["output"] = _gyro_table_into_output(doc.pop("gyro"), doc.get("output"), source)
     for name, table in doc.items():
         if name not in sections:
             raise unknown_key(source, name, sections, what="table")

@@ -37,7 +37,8 @@ from magsphere import vehicle_id
 from magsphere.online.config import EstimatorConfig
 from magsphere.online.estimator import OnlineCalibrator
 from magsphere.online.heading import magnetic_heading_deg_scalar, true_heading_deg_scalar
-from magsphere.online.heading_filter import HeadingFilter, HeadingFilterConfig, yaw_rate
+from magsphere.online.output_stage import HeadingOutputStage, OutputStageConfig
+from magsphere.online.spread_record import spread_for
 from magsphere.online.types import (
     AccelSample,
     Calibration,
@@ -78,7 +79,7 @@ FAULTS = ("mag_wrong_sensor", "mag_duplicate", "mag_time_backwards", "mag_zero",
           "accel_zero", "accel_clock_resets", "gyro_wrong_sensor", "gyro_clock_resets",
           "heading_withheld_field")
 
-#: Oldest gyro sample (s before a raw sample) the gyro filter propagates with.
+#: Oldest gyro sample (s before a raw sample) the output stage's attitude filter takes.
 GYRO_MAX_GAP_S = 1.0
 
 _IDENTITY = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
@@ -98,6 +99,7 @@ class VehicleCounters:
     gyro_in: int = 0          # gyro samples that reached the checks
     headings_out: int = 0     # raw samples answered with a heading output
     level_assumed: int = 0    # headings computed without an accelerometer sample
+    disturbed: int = 0        # headings flagged disturbed by the output stage
     # persistence
     persisted: int = 0        # calibration records written
     persist_failures: int = 0  # writes that failed (retried after PERSIST_RETRY_S)
@@ -167,7 +169,8 @@ class VehicleSettings:
     units: str
     convention: str
     estimator: EstimatorConfig
-    gyro: HeadingFilterConfig | None
+    #: Feed the gyro stream to the output stage's attitude filter (service.gyro_fusion).
+    use_gyro: bool
     declination_deg: float | None
     pair_max_gap_s: float
     checks: ChecksSection = ChecksSection()
@@ -177,6 +180,16 @@ class VehicleSettings:
     mount: tuple[tuple[float, ...], ...] = _IDENTITY
     #: The same for accelerometer and gyro values (``service.imu_mount``).
     imu_mount: tuple[tuple[float, ...], ...] = _IDENTITY
+    #: The output stage: attitude, per-sample uncertainty, disturbance flag
+    #: (``[output.stage]``, ``online.output_stage.OutputStageConfig``).
+    output: OutputStageConfig = OutputStageConfig()
+    #: Publish the output stage's per-sample sigma and disturbance flag (``output.per_sample``).
+    #: False: the calibration's constant sigma, no flag, no gyro filter (cheaper; not honest
+    #: off level).
+    per_sample: bool = True
+    #: 1-sigma heading error (deg) taken for a calibration whose record carries no
+    #: spread (``output.fallback_calibration_sigma_deg``; ``online.spread_record``).
+    fallback_calibration_sigma_deg: float = 1.0
 
 
 class VehiclePipeline:
@@ -194,11 +207,17 @@ class VehiclePipeline:
         self._imu_mount = _rotation(settings.imu_mount)
         # where the aligner hands IMU samples over, per kind (pairing.IMU_KINDS)
         self._imu_checks = (self.on_accel, self.on_gyro)
-        self.filter = HeadingFilter(settings.gyro) if settings.gyro is not None else None
-        self._gyro_t: float | None = None
+        #: The output stage (None with per_sample off): its own attitude filter is
+        #: the one gyro filter of the heading path.
+        self.stage = HeadingOutputStage(settings.output) if settings.per_sample else None
+        self._use_gyro = settings.use_gyro and settings.per_sample
+        self._stage_cal: Calibration | None = None
+        #: Calibrations put into force without a spread of their own (the fallback).
+        self.spread_fallbacks = 0
         self.counters: dict[str, int] = {
             "mag_in": 0, "accel_in": 0, "gyro_in": 0, "headings_out": 0, "level_assumed": 0,
             "persisted": 0, "persist_failures": 0, "mag_out_of_order": 0,
+            "disturbed": 0,
         }
         self.faults: dict[str, int] = dict.fromkeys(FAULTS, 0)
         #: Why the last refused raw sample was refused (a key of faults).
@@ -553,43 +572,69 @@ class VehiclePipeline:
         cx = m00 * fx + m01 * fy + m02 * fz
         cy = m10 * fx + m11 * fy + m12 * fz
         cz = m20 * fx + m21 * fy + m22 * fz
-        if self.filter is None and self.checks.field_tolerance:
+        if self.stage is not None:
+            return self._stage_heading(s, cal, acc, state, units, (cx, cy, cz))
+        if self.checks.field_tolerance and self._field_off(cal, cx, cy, cz):
             # |corrected| off the expected F: a disturbance bends the field, the heading
-            # would be wrong with the calibration's confidence. Withheld (the gyro
-            # filter, when on, bridges such transients itself).
-            f2 = cal.field_strength * cal.field_strength
-            n2 = cx * cx + cy * cy + cz * cz
-            if n2 < self._field_lo2 * f2 or n2 > self._field_hi2 * f2:
-                self.faults["heading_withheld_field"] += 1
-                return HeadingOutput(s.t_s, s.seq, None, None, None, state, (cx, cy, cz),
-                                     units, acc is None)
+            # would be wrong with the calibration's confidence. Withheld.
+            self.faults["heading_withheld_field"] += 1
+            return HeadingOutput(s.t_s, s.seq, None, None, None, state, (cx, cy, cz),
+                                 units, acc is None)
         if acc is None:
             self.counters["level_assumed"] += 1
             heading = magnetic_heading_deg_scalar(cx, cy, cz)
-            roll = pitch = 0.0
         else:
             ax, ay, az = acc.accel
             heading = magnetic_heading_deg_scalar(cx, cy, cz, ax, ay, az)
-            roll = math.atan2(-ay, -az)
-            pitch = math.atan2(ax, math.hypot(ay, az))
-        unc = cal.heading_uncertainty_deg
-        if self.filter is not None:
-            heading = self._fuse(s.t_s, heading, unc, roll, pitch)
         true = None
         if self.settings.declination_deg is not None:
             true = true_heading_deg_scalar(heading, self.settings.declination_deg)
-        return HeadingOutput(s.t_s, s.seq, heading, true, unc, state, (cx, cy, cz), units,
-                             acc is None)
+        return HeadingOutput(s.t_s, s.seq, heading, true, cal.heading_uncertainty_deg, state,
+                             (cx, cy, cz), units, acc is None)
 
-    def _fuse(self, t_s: float, heading: float, unc: float | None, roll: float,
-              pitch: float) -> float:
-        f = self.filter
-        assert f is not None
-        g = self.gyro.latest_not_newer(t_s, GYRO_MAX_GAP_S)
-        if g is not None:
-            f.predict_to(t_s, yaw_rate(g.gyro, roll, pitch))
-        f.update(t_s, heading, unc)
-        return f.heading_deg if f.heading_deg is not None else heading
+    def _field_off(self, cal: Calibration, cx: float, cy: float, cz: float) -> bool:
+        """|corrected| outside [1 - tol, 1 + tol] F (``checks.field_tolerance``)."""
+        f2 = cal.field_strength * cal.field_strength
+        n2 = cx * cx + cy * cy + cz * cz
+        return n2 < self._field_lo2 * f2 or n2 > self._field_hi2 * f2
+
+    def _stage_heading(self, s: MagSample, cal: Calibration, acc: AccelSample | None,
+                       state: str, units: str, c: tuple[float, float, float]) -> HeadingOutput:
+        """The output stage's heading, per-sample sigma, disturbance flag and covariance."""
+        stage = self.stage
+        assert stage is not None
+        if cal is not self._stage_cal:
+            spread, fallback = spread_for(cal, self.settings.fallback_calibration_sigma_deg)
+            if fallback:
+                self.spread_fallbacks += 1
+                log.info("%s: the calibration carries no spread (an older or foreign record): "
+                         "its sigma is the stated fallback of %.2f deg", self.settings.vehicle,
+                         self.settings.fallback_calibration_sigma_deg)
+            stage.set_calibration(cal, spread)
+            self._stage_cal = cal
+        g = None
+        if self._use_gyro:
+            gs = self.gyro.latest_not_newer(s.t_s, GYRO_MAX_GAP_S)
+            g = None if gs is None else gs.gyro
+        est = stage.update(s.t_s, np.array(c), None if acc is None else acc.accel, g)
+        level = est.level_assumed
+        if level:
+            self.counters["level_assumed"] += 1
+        heading, unc, disturbed = est.heading_deg, est.uncertainty_deg, est.disturbed
+        if disturbed:
+            self.counters["disturbed"] += 1
+            if (g is None and self.checks.field_tolerance
+                    and self._field_off(cal, c[0], c[1], c[2])):
+                # far off F with no gyro to coast on: the heading says nothing; withheld,
+                # flagged (with a gyro the filter coasts through it)
+                self.faults["heading_withheld_field"] += 1
+                heading = unc = None
+        true = None
+        if heading is not None and self.settings.declination_deg is not None:
+            true = true_heading_deg_scalar(heading, self.settings.declination_deg)
+        cov = est.field_covariance
+        return HeadingOutput(s.t_s, s.seq, heading, true, unc, state, c, units, level,
+                             disturbed, None if cov is None else tuple(cov.reshape(-1).tolist()))
 
     def snapshot(self) -> VehicleCounters:
         """Every counter of the vehicle now."""
@@ -617,11 +662,11 @@ class VehiclePipeline:
             "persist_error": self.persist_error,
             "warm_start_error": self.warm_start_error,
         }
-        if self.filter is not None:
-            d["gyro_filter"] = {"accepted": self.filter.accepted,
-                                "rejected_transients": self.filter.rejected,
-                                "resets": self.filter.resets,
-                                "bias_rad_s": self.filter.bias_rad_s}
+        if self.stage is not None:
+            st = self.stage
+            d["output_stage"] = {"disturbed": st.n_disturbed, "coast_resets": st.n_coast_resets,
+                                 "spread_fallbacks": self.spread_fallbacks,
+                                 "gyro": self._use_gyro}
         return d
 
 

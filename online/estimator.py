@@ -45,7 +45,7 @@ from dataclasses import replace
 import numpy as np
 
 from . import decision as decisions
-from . import drift
+from . import drift, quadric
 from .candidates import (
     CandidateFitter,
     coefficient_covariance,
@@ -58,8 +58,10 @@ from .drift_tracker import DriftTracker
 from .gate import Gate
 from .information import InformationState, fibonacci_directions
 from .intake import Intake, RecentRing
+from .spread_record import with_spread
 from .status import EstimatorCounters, EstimatorStatus
 from .types import Calibration, Ellipsoid, EstimatorState, FitModel, Reason
+from .uncertainty import CalibrationSpread, spread_from_fit
 
 _CHUNK = 1 << 16  # vectorised path: samples per block (stays in cache)
 
@@ -281,8 +283,7 @@ class OnlineCalibrator:
         if (self.calibration is not None and self._last_decision is not None and not force
                 and not grew):
             return self._last_decision
-        decision = self._judge(final=force)
-        self._apply(decision)
+        decision = self._apply(self._judge(final=force))
         if drift_note:
             self.message = f"{self.message}; {drift_note}"
         self._last_decision = decision
@@ -336,12 +337,17 @@ class OnlineCalibrator:
         self.last_coverage = coverage
         return self._fitter.best(info, self._n_fit, coverage, pos)
 
-    def _apply(self, d: Decision) -> None:
-        """Put the decision into effect: a replacement goes into force."""
+    def _apply(self, d: Decision) -> Decision:
+        """Put the decision into effect: a replacement goes into force (carrying its
+        spread: the decision returned names that calibration)."""
         cfg, info = self.config, self._info
         self.candidate = d.candidate
         if d.replace_current and d.candidate is not None:
             first = self.calibration is None or not self._gate.gating
+            # the calibration carries its fit's spread (the information now is the
+            # one it was fitted on), so the per-sample sigma and its record have it
+            self.candidate = self._with_spread(d.candidate)
+            d = replace(d, candidate=self.candidate)
             self.calibration = d.candidate
             self.model = d.model
             self.n_acceptances += 1
@@ -358,6 +364,21 @@ class OnlineCalibrator:
                 info.anchor_prior(d.candidate.ellipsoid, self.last_coverage,
                                   self._intake.n_decided)
         self.state, self.reason, self.message = decisions.outcome(d, self.calibration)
+        return d
+
+    def _with_spread(self, cal: Calibration) -> Calibration:
+        """``cal`` with the spread of the fit behind it (``online.spread_record``)."""
+        pos = self._intake.n_decided
+        cov = coefficient_covariance(self._info, pos, cal.model)
+        z = self._info.total(pos)
+        if cov is None or not np.all(np.isfinite(z)):
+            return cal
+        try:
+            theta, _, _ = quadric.solve(z, cal.model)
+            spread = spread_from_fit(theta, cov, cal.model, cal.field_strength)
+        except (np.linalg.LinAlgError, ValueError):
+            spread = CalibrationSpread.none()  # no linear spread: the fallback applies
+        return with_spread(cal, spread)
 
     def _purge_recent_outliers(self) -> int:
         """At the first acceptance, take the recent samples the new calibration gates

@@ -270,6 +270,28 @@ def _check_matrix(matrix: np.ndarray, convention: Any, seed: SeedModel) -> None:
                     f"convention must be 'symmetric' or 'seed', got {_short(convention)}")
 
 
+#: Most one-sigma steps of a record's "spread" (online.spread_record.MAX_SPREAD_STEPS).
+MAX_SPREAD_STEPS = 9
+
+
+def _check_spread(value: Any) -> None:
+    """``spread``: {"steps": K <= MAX_SPREAD_STEPS lists of 12 finite numbers}."""
+    if not isinstance(value, dict) or "steps" not in value:
+        raise _fail(RecordReason.NOT_OBJECT, "spread must be an object with 'steps' or null")
+    steps = value["steps"]
+    if not isinstance(steps, list) or not 1 <= len(steps) <= MAX_SPREAD_STEPS:
+        got = f"{len(steps)} steps" if isinstance(steps, list) else _short(steps)
+        raise _fail(RecordReason.BAD_SHAPE,
+                    f"spread.steps must be 1..{MAX_SPREAD_STEPS} lists of 12 numbers, got {got}")
+    for i, step in enumerate(steps):
+        if not isinstance(step, list) or len(step) != 12:
+            got = f"{len(step)} elements" if isinstance(step, list) else _short(step)
+            raise _fail(RecordReason.BAD_SHAPE,
+                        f"spread.steps[{i}] must be 12 numbers (a 3x4 map), got {got}")
+        for j, v in enumerate(step):
+            _number(f"spread.steps[{i}][{j}]", v)
+
+
 def from_record(rec: Any) -> Calibration:
     """Calibration from a record dict, checked for meaning; raises RecordError only.
 
@@ -278,7 +300,8 @@ def from_record(rec: Any) -> Calibration:
     "symmetric") or K^-1 of its own seed_model (convention "seed"), the quality
     figures in range (samples >= 1, coverage in (0, 1], fit error in
     [0, MAX_FIT_ERROR], condition >= 1), the heading uncertainty in [0, 180] deg,
-    every string Unicode text.
+    the calibration spread (``spread``: 1..MAX_SPREAD_STEPS steps of 12 finite
+    numbers, or absent/null), every string Unicode text.
     """
     try:
         return _from_record(rec)
@@ -353,6 +376,8 @@ def _from_record(rec: Any) -> Calibration:
         tilt = validity.get("max_tilt_deg")
         if tilt is not None:
             _number("validity.max_tilt_deg", tilt, 0.0, 180.0)
+    if rec.get("spread") is not None:
+        _check_spread(rec["spread"])
     created = rec.get("created")
     known = {
         "format", "offset", "matrix", "field_strength", "units", "convention", "seed_model",

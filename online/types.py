@@ -291,6 +291,11 @@ class HeadingOutput:
     force); true_heading_deg only when the declination is known; field is the
     corrected field in ``units`` (None before a calibration); level_assumed is
     True when no accelerometer sample was available for tilt compensation.
+    uncertainty_deg is the total 1-sigma heading uncertainty of this sample
+    (``online.output_stage``); disturbed: the sample's field disagrees with the
+    reference field or the gyro-propagated heading; field_covariance: the
+    compensated field's 3x3 covariance, 9 numbers row-major in ``units`` squared
+    (None when not estimated).
     """
 
     t_s: float
@@ -302,3 +307,5 @@ class HeadingOutput:
     field: tuple[float, float, float] | None
     units: str
     level_assumed: bool = True
+    disturbed: bool = False
+    field_covariance: tuple[float, ...] | None = None

@@ -13,7 +13,6 @@ import numpy as np
 import pytest
 from magsphere.online.config import EstimatorConfig
 from magsphere.online.heading import magnetic_heading_deg
-from magsphere.online.heading_filter import HeadingFilterConfig
 from magsphere.online.types import AccelSample, GyroSample, MagSample
 from scipy.spatial.transform import Rotation
 
@@ -34,7 +33,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 def _settings(tmp_path, **kw) -> VehicleSettings:
     base = dict(vehicle="v1", state_dir=str(tmp_path), field_strength=F, units="uT",
-                convention="symmetric", estimator=EstimatorConfig(), gyro=None,
+                convention="symmetric", estimator=EstimatorConfig(), use_gyro=False,
                 declination_deg=None, pair_max_gap_s=0.2)
     base.update(kw)
     return VehicleSettings(**base)
@@ -184,11 +183,11 @@ def test_kill_9_during_persistence_leaves_old_or_new(tmp_path):
     assert len(leftovers) <= 200  # at most one temp file per killed writer, never the record
 
 
-def test_gyro_fusion_rejects_a_magnetic_transient(tmp_path):
+def test_gyro_fusion_coasts_through_a_magnetic_transient(tmp_path):
     rng = np.random.default_rng(7)
     dist = sim.Distortion.random(rng, F)
     rec = sim.tumble(1500, rng, distortion=dist, noise_rel=0.005)
-    p = VehiclePipeline(_settings(tmp_path, state_dir=None, gyro=HeadingFilterConfig()))
+    p = VehiclePipeline(_settings(tmp_path, state_dir=None, use_gyro=True))
     _feed(p, rec)  # calibrate
     drive = sim.level_drive(1500, rng, turns=2, distortion=dist, noise_rel=0.01)
     drive = sim.add_burst(drive, start_s=10.0, duration_s=3.0, rel=0.5)
@@ -206,9 +205,10 @@ def test_gyro_fusion_rejects_a_magnetic_transient(tmp_path):
     burst = drive.disturbed
     err = _wrap([o.heading_deg for o in outs] - drive.yaw_deg)
     err = _wrap(err - np.median(err[~burst][-500:]))
-    assert p.filter.rejected > 0
+    flagged = np.array([o.disturbed for o in outs])
+    assert p.stage.n_disturbed > 0 and flagged[burst].mean() > 0.5
     assert np.max(np.abs(err[burst])) < 10.0
-    assert p.status()["gyro_filter"]["rejected_transients"] == p.filter.rejected
+    assert p.status()["output_stage"]["disturbed"] == p.stage.n_disturbed
 
 
 def test_every_counter_of_the_vehicle_is_in_its_status(tmp_path):

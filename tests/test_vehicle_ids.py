@@ -23,7 +23,7 @@ TRICKY = ["a b", "a_b", "a:b", "a\\b", "a%20b", "a%2520b", "a/b", "a.b", "a-b", 
 def _settings(tmp_path, vehicle: str) -> VehicleSettings:
     return VehicleSettings(vehicle=vehicle, state_dir=str(tmp_path), field_strength=F,
                            units="uT", convention="symmetric", estimator=EstimatorConfig(),
-                           gyro=None, declination_deg=None, pair_max_gap_s=0.2)
+                           use_gyro=False, declination_deg=None, pair_max_gap_s=0.2)
 
 
 def test_state_file_names_are_injective_and_plain_file_names():
