@@ -40,8 +40,9 @@ from magsphere.csvlog import LogChunk, LogFormatError, LogStats, parse_columns
 from magsphere.extras import MissingExtra, extra_for, require
 from magsphere.online.config import ConfigError, EstimatorConfig
 from magsphere.online.estimator import Decision, OnlineCalibrator
-from magsphere.online.heading import magnetic_heading_deg_scalar
+from magsphere.online.output_stage import HeadingOutputStage
 from magsphere.online.record import FORMAT, to_record
+from magsphere.online.spread_record import spread_for
 from magsphere.online.types import Calibration, CalibrationError, InvalidSample
 from magsphere.output_file import OutputError, atomic_output, resolve_output
 from magsphere.persistence import load_calibration, record_json
@@ -59,7 +60,13 @@ EXIT_NO_CALIBRATION = 3
 
 #: First columns of the replay CSV, fixed by CONVENTIONS.md; then the extras.
 REPLAY_COLUMNS = ("t", "state", "heading_deg", "cx", "cy", "cz", "offset_x", "offset_y", "offset_z")
-REPLAY_EXTRA_COLUMNS = ("uncertainty_deg", "model")
+#: uncertainty_deg: the sample's own total 1-sigma; disturbed: 0/1 (CONVENTIONS.md,
+#: "Per-sample uncertainty"; online.output_stage).
+REPLAY_EXTRA_COLUMNS = ("uncertainty_deg", "model", "disturbed")
+#: Replay's output stage: 1-sigma heading error (deg) taken for a calibration whose
+#: record carries no spread (``--calibration`` of an older or foreign record), the
+#: service's ``output.fallback_calibration_sigma_deg`` default.
+REPLAY_FALLBACK_CALIBRATION_SIGMA_DEG = 1.0
 
 
 class _UsageError(Exception):
@@ -375,14 +382,17 @@ def _write_fit_report(args: argparse.Namespace, source: str, log: LogChunk,
 
 # ----------------------------------------------------------------- replay
 def _rows(chunks: Iterator[LogChunk], progress: Progress | None = None):
-    """(index, t_s, (x, y, z), accel tuple or None) for every usable row, streamed."""
+    """(index, t_s, (x, y, z), accel tuple or None, gyro tuple or None) for every
+    usable row, streamed."""
     i = 0
     for c in chunks:
         if progress is not None:
             progress.update()
         acc = c.accel.tolist() if c.accel is not None else None
+        gyr = c.gyro.tolist() if c.gyro is not None else None
         for k, (t, r) in enumerate(zip(c.t_s.tolist(), c.raw.tolist(), strict=True)):
-            yield i, t, r, (acc[k] if acc is not None else None)
+            yield (i, t, r, (acc[k] if acc is not None else None),
+                   (gyr[k] if gyr is not None else None))
             i += 1
 
 
@@ -421,7 +431,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
         config, field_strength=field_strength, units=units, convention=args.convention,
         initial=initial,
     )
-    if not log.has_accel:
+    if not log.has_accel and not log.has_gyro:
         _err("note: no accelerometer in the log: heading_deg assumes a level sensor")
     view = _open_view(args.rerun_save, log.source) if args.rerun_save is not None else None
     progress = Progress("replay", log, args.progress)
@@ -455,8 +465,12 @@ def _replay_rows(args, log: LogStats, chunks: Iterator[LogChunk], est, out, view
     writer.writerow(REPLAY_COLUMNS + REPLAY_EXTRA_COLUMNS)
     cal_seen: Calibration | None = None
     fixed: list[str] = []
+    model = ""
     off = mat = None
-    for i, t_i, (x, y, z), a in _rows(chunks, progress):
+    # the service's output stage: attitude (gyro-aided when the log has gx,gy,gz),
+    # the sample's own sigma and disturbance flag
+    stage = HeadingOutputStage()
+    for i, t_i, (x, y, z), a, g in _rows(chunks, progress):
         last_t = t_i
         try:
             ok = est.update((x, y, z), a) if a is not None else est.update((x, y, z))
@@ -470,7 +484,7 @@ def _replay_rows(args, log: LogStats, chunks: Iterator[LogChunk], est, out, view
         cal = est.calibration
         if cal is None:
             writer.writerow((_fmt_t(t_i), est.state.value, "", "", "", "", "", "", "",
-                             "", ""))
+                             "", "", ""))
             rows += 1
             if view is not None:
                 view.log_sample(i, t_i, (x, y, z), True, None)
@@ -480,23 +494,23 @@ def _replay_rows(args, log: LogStats, chunks: Iterator[LogChunk], est, out, view
             cal_seen = cal
             off = cal.offset.tolist()
             mat = cal.body_matrix.tolist()
-            fixed = [_fmt(v) for v in off] + [
-                _fmt(cal.heading_uncertainty_deg), cal.model.value
-            ]
+            fixed = [_fmt(v) for v in off]
+            model = cal.model.value
+            spread, _ = spread_for(cal, REPLAY_FALLBACK_CALIBRATION_SIGMA_DEG)
+            stage.set_calibration(cal, spread)
         dx, dy, dz = x - off[0], y - off[1], z - off[2]
         cx = mat[0][0] * dx + mat[0][1] * dy + mat[0][2] * dz
         cy = mat[1][0] * dx + mat[1][1] * dy + mat[1][2] * dz
         cz = mat[2][0] * dx + mat[2][1] * dy + mat[2][2] * dz
-        try:
-            heading = (
-                magnetic_heading_deg_scalar(cx, cy, cz, *a) if a is not None
-                else magnetic_heading_deg_scalar(cx, cy, cz)
-            )
-        except ValueError:  # zero specific force (free fall): tilt is undefined
-            heading = None
+        free_fall = a is not None and a[0] == 0.0 and a[1] == 0.0 and a[2] == 0.0
+        out_i = stage.update(t_i, np.array((cx, cy, cz)), None if free_fall else a, g)
+        heading, unc = out_i.heading_deg, out_i.uncertainty_deg
+        if free_fall and g is None:  # zero specific force: the tilt is undefined
+            heading = unc = None
             no_tilt += 1
         writer.writerow([_fmt_t(t_i), est.state.value, _fmt(heading), _fmt(cx),
-                         _fmt(cy), _fmt(cz), *fixed])
+                         _fmt(cy), _fmt(cz), *fixed, _fmt(unc), model,
+                         "1" if out_i.disturbed else "0"])
         rows += 1
         if view is not None:
             view.log_sample(i, t_i, (x, y, z), view.gate(est, (x, y, z)),

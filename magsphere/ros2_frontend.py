@@ -185,9 +185,10 @@ class Ros2Frontend:
 
     def _field_covariance(self, out: HeadingOutput) -> tuple[float, ...]:
         """Row-major covariance (T^2, FLU) of the compensated field: the output's own
-        (FRD, units^2) when it has one, else isotropic from the calibration's fit
-        error (|corrected|/F RMS times F per axis), else all zero (unknown)."""
-        cov = getattr(out, "covariance", None)
+        per-sample one (``HeadingOutput.field_covariance``, FRD, units^2) when it has
+        one, else isotropic from the calibration's fit error (|corrected|/F RMS times
+        F per axis; ``output.per_sample`` off), else all zero (unknown)."""
+        cov = out.field_covariance
         if cov is not None:
             c = ros2.covariance_flu_from_frd(cov) / self.scale**2
             return tuple(float(v) for v in c.reshape(-1))

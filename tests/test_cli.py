@@ -248,7 +248,7 @@ def test_replay_tumble(capsys, logs, tmp_path):
     header, rows = read_csv(out_csv)
     assert header.startswith(HEADER + ",")
     assert tuple(header.split(",")[:9]) == REPLAY_COLUMNS
-    assert header.split(",")[9:] == ["uncertainty_deg", "model"]
+    assert header.split(",")[9:] == ["uncertainty_deg", "model", "disturbed"]
     assert len(rows) == 2000
     rec = logs["rec"]
     np.testing.assert_array_equal([float(r["t"]) for r in rows], rec.t_s)
@@ -260,7 +260,8 @@ def test_replay_tumble(capsys, logs, tmp_path):
     assert all(s == "accepted" for s in states[first:])  # a clean log never loses it
     assert set(states[:first]) <= {"collecting", "converging", "rejected"}
     for r in rows[:first]:
-        assert all(r[k] == "" for k in REPLAY_COLUMNS[2:] + ("uncertainty_deg", "model"))
+        assert all(r[k] == "" for k in REPLAY_COLUMNS[2:] + ("uncertainty_deg", "model",
+                                                             "disturbed"))
     for i, r in enumerate(rows[first:], start=first):
         assert r["heading_deg"] != "" and 0.0 <= float(r["heading_deg"]) < 360.0
         assert r["model"] == "ellipsoid"

@@ -256,7 +256,7 @@ def test_header_bytes():
     assert encode_mag(MAG)[:4] == b"MS\x01\x01"
     assert encode_accel(ACCEL)[:4] == b"MS\x01\x02"
     assert encode_gyro(GYRO)[:4] == b"MS\x01\x03"
-    assert encode_heading(HEADING)[:4] == b"MS\x01\x04"
+    assert encode_heading(HEADING)[:4] == b"MS\x02\x04"  # heading frames: version 2
 
 
 def test_vector_layout_matches_docs():
@@ -268,7 +268,7 @@ def test_vector_layout_matches_docs():
 def test_heading_layout_matches_docs():
     fields = struct.unpack("<2sBBdIBBffffffB", encode_heading(HEADING))
     magic, ver, kind, t, seq, flags, state, h, th, u, cx, cy, cz, units = fields
-    assert (magic, ver, kind, t, seq) == (b"MS", 1, 4, 12.34, 17)
+    assert (magic, ver, kind, t, seq) == (b"MS", 2, 4, 12.34, 17)
     assert flags == 0b10111  # heading, true heading, field, uncertainty valid; not level
     assert state == 2 and units == 1
     assert (h, th, u) == (f32(123.4), f32(125.9), f32(0.8))
@@ -401,7 +401,11 @@ def test_binary_heading_values_ignored_when_flag_clear():
 
 def test_binary_heading_reserved_flags_state_units():
     frame = encode_heading(HEADING)
-    raises_wire(decode_heading, _poke(frame, 16, "<B", 0x20 | frame[16]), match="reserved flag")
+    raises_wire(decode_heading, _poke(frame, 16, "<B", 0x40 | frame[16]), match="reserved flag")
+    # bit 5 (disturbed) is reserved in a version 1 heading frame
+    v1 = b"MS\x01" + frame[3:]
+    assert decode_heading(v1).disturbed is False
+    raises_wire(decode_heading, _poke(v1, 16, "<B", 0x20 | frame[16]), match="reserved flag")
     raises_wire(decode_heading, _poke(frame, 17, "<B", 4), match="unknown state code 4")
     raises_wire(decode_heading, _poke(frame, 42, "<B", 7), match="unknown units code 7")
 
@@ -462,7 +466,7 @@ def test_json_forms_exactly_as_contract():
     assert json.loads(heading_to_json(HEADING)) == {
         "t": 12.34, "seq": 17, "heading_deg": 123.4, "true_heading_deg": 125.9,
         "uncertainty_deg": 0.8, "state": "accepted", "field": [19.8, -2.1, 44.7],
-        "units": "uT", "level_assumed": False,
+        "units": "uT", "level_assumed": False, "disturbed": False,
     }
     empty = json.loads(heading_to_json(HEADING_EMPTY))
     assert empty["heading_deg"] is None and empty["true_heading_deg"] is None

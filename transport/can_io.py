@@ -28,7 +28,8 @@ id          message           signals (start bit | length)
 0x102       GyroRaw           gx, gy, gz (0.0001 rad/s), counter 48|8
 0x110       Heading           heading 0|16, true_heading 16|16, uncertainty 32|16
                               (0.01 deg, 0xFFFF = not available / unknown), state 48|4,
-                              heading_valid 52|1, level_assumed 53|1, counter 56|8
+                              heading_valid 52|1, level_assumed 53|1, disturbed 54|1
+                              (optional in a custom DBC), counter 56|8
 0x111       CompensatedField  cx, cy, cz (0.01, signed), counter 48|8, saturated 56|1,
                               units 57|2 (0 uT, 1 raw, 3 other)
 ==========  ================  ===========================================================
@@ -314,6 +315,9 @@ class CanCodec:
         self._state_raw = self._choice_map(heading_message, "state", _STATE_NAMES)
         self._unit_raw = self._choice_map(compensated_message, "units", _UNIT_NAMES)
         heading = self._messages["heading"]
+        #: The heading message has the optional ``disturbed`` signal (the shipped DBC
+        #: does; a DBC written before it still works, without the flag).
+        self._heading_disturbed = any(s.name == "disturbed" for s in heading.signals)
         self._max_u16 = {
             s: (1 << heading.get_signal_by_name(s).length) - 1
             for s in ("heading", "true_heading", "uncertainty")
@@ -503,6 +507,8 @@ class CanCodec:
             "level_assumed": int(bool(out.level_assumed)),
             "counter": out.seq % 256,
         }
+        if self._heading_disturbed:  # a DBC written before the signal has no bit for it
+            raw["disturbed"] = int(bool(out.disturbed))
         return self._frame(message, raw, out.t_s)
 
     def encode_compensated(self, out: HeadingOutput) -> can.Message | None:

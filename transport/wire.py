@@ -41,8 +41,9 @@ from magsphere.online.types import (
 
 __all__ = [
     "CALIBRATION_FORMAT", "ENCODING_BINARY", "ENCODING_JSON", "FLAG_FIELD_VALID",
-    "FLAG_HEADING_VALID", "FLAG_LEVEL_ASSUMED", "FLAG_TRUE_HEADING_VALID",
-    "FLAG_UNCERTAINTY_VALID", "FRAME_SIZES", "STATE_CODES", "UNITS_CODES", "UNITS_OTHER",
+    "FLAG_DISTURBED", "FLAG_HEADING_VALID", "FLAG_LEVEL_ASSUMED", "FLAG_TRUE_HEADING_VALID",
+    "FLAG_UNCERTAINTY_VALID", "FRAME_SIZES", "HEADING_VERSION", "STATE_CODES", "UNITS_CODES",
+    "UNITS_OTHER",
     "KIND_ACCEL",
     "KIND_GYRO", "KIND_HEADING", "KIND_MAG", "MAGIC", "MAX_PAYLOAD", "SCHEMA_ACCEL",
     "SCHEMA_GYRO", "SCHEMA_HEADING", "SCHEMA_MAG", "SUPPORTED_VERSIONS", "WIRE_VERSION",
@@ -90,7 +91,12 @@ class WireError(ValueError):
 # constants
 
 WIRE_VERSION = 1
-SUPPORTED_VERSIONS: tuple[int, ...] = (1,)
+#: The version of the heading frames written (2: the FLAG_DISTURBED bit; the raw,
+#: accel and gyro frames stay at WIRE_VERSION). Version 1 heading frames are read.
+HEADING_VERSION = 2
+SUPPORTED_VERSIONS: tuple[int, ...] = (1, 2)
+#: Versions read per frame kind (the others refused with BAD_VERSION).
+_KIND_VERSIONS = {1: (1,), 2: (1,), 3: (1,), 4: (1, 2)}
 MAGIC = b"MS"
 MAX_PAYLOAD = 64 * 1024  # bytes; larger payloads are refused before parsing
 
@@ -106,7 +112,7 @@ ENCODING_BINARY = "zenoh/bytes"
 SCHEMA_MAG = "magsphere.mag/1"
 SCHEMA_ACCEL = "magsphere.accel/1"
 SCHEMA_GYRO = "magsphere.gyro/1"
-SCHEMA_HEADING = "magsphere.heading/1"
+SCHEMA_HEADING = "magsphere.heading/2"
 _SCHEMAS = {
     KIND_MAG: SCHEMA_MAG, KIND_ACCEL: SCHEMA_ACCEL, KIND_GYRO: SCHEMA_GYRO,
     KIND_HEADING: SCHEMA_HEADING,
@@ -120,7 +126,10 @@ FLAG_TRUE_HEADING_VALID = 0x02
 FLAG_FIELD_VALID = 0x04
 FLAG_LEVEL_ASSUMED = 0x08
 FLAG_UNCERTAINTY_VALID = 0x10
-_FLAGS_RESERVED = 0xE0
+#: Heading frame version 2: the sample is flagged disturbed (``HeadingOutput.disturbed``).
+FLAG_DISTURBED = 0x20
+_FLAGS_RESERVED = 0xE0  # version 1 heading frames
+_FLAGS_RESERVED_V2 = 0xC0
 
 STATE_CODES = {"collecting": 0, "converging": 1, "accepted": 2, "rejected": 3}
 _STATE_NAMES = {v: k for k, v in STATE_CODES.items()}
@@ -369,6 +378,13 @@ def _frame(data: Any, kind: int | None) -> tuple[bytes, int]:
             f"{ctx}: unknown frame kind {got} (known: {known})",
             reason=WireReason.WRONG_KIND,
         )
+    if version not in _KIND_VERSIONS[got]:
+        supported = ", ".join(str(v) for v in _KIND_VERSIONS[got])
+        raise WireError(
+            f"{ctx}: unsupported wire version {version} for a {_KIND_NAMES[got]} frame "
+            f"(supported versions: {supported})",
+            reason=WireReason.BAD_VERSION,
+        )
     if kind is not None and got != kind:
         raise WireError(
             f"{ctx}: wrong kind: expected {kind} ({_KIND_NAMES[kind]}), "
@@ -492,11 +508,12 @@ def _encode_heading_fast(out: HeadingOutput) -> bytes | None:
              | (0 if th is None else FLAG_TRUE_HEADING_VALID)
              | (0 if u is None else FLAG_UNCERTAINTY_VALID)
              | (0 if f is None else FLAG_FIELD_VALID)
-             | (FLAG_LEVEL_ASSUMED if out.level_assumed else 0))
+             | (FLAG_LEVEL_ASSUMED if out.level_assumed else 0)
+             | (FLAG_DISTURBED if out.disturbed else 0))
     nan = math.nan
     cx, cy, cz = (nan, nan, nan) if f is None else f
     try:
-        return _HEADING_FRAME.pack(MAGIC, WIRE_VERSION, KIND_HEADING, out.t_s, out.seq, flags,
+        return _HEADING_FRAME.pack(MAGIC, HEADING_VERSION, KIND_HEADING, out.t_s, out.seq, flags,
                                    STATE_CODES[out.state], nan if h is None else h,
                                    nan if th is None else th, nan if u is None else u,
                                    cx, cy, cz, units)
@@ -505,8 +522,10 @@ def _encode_heading_fast(out: HeadingOutput) -> bytes | None:
 
 
 def encode_heading(out: HeadingOutput) -> bytes:
-    """Binary frame (43 bytes) of a heading output. Absent values are written as NaN
-    with their valid flag clear; units other than raw/uT/nT/G/mG become code 255."""
+    """Binary frame (43 bytes, version HEADING_VERSION) of a heading output. Absent
+    values are written as NaN with their valid flag clear; units other than
+    raw/uT/nT/G/mG become code 255; ``disturbed`` is FLAG_DISTURBED. The field
+    covariance has no binary form (JSON ``mag/compensated`` carries it)."""
     fast = _encode_heading_fast(out)
     return fast if fast is not None else _encode_heading_strict(out)
 
@@ -533,6 +552,8 @@ def _encode_heading_strict(out: HeadingOutput) -> bytes:
         flags |= FLAG_LEVEL_ASSUMED
     if unc is not None:
         flags |= FLAG_UNCERTAINTY_VALID
+    if bool(out.disturbed):
+        flags |= FLAG_DISTURBED
     nan = math.nan
     cx, cy, cz = fld if fld is not None else (nan, nan, nan)
     body = _HEADING_BODY.pack(
@@ -542,7 +563,7 @@ def _encode_heading_strict(out: HeadingOutput) -> bytes:
         nan if unc is None else unc,
         cx, cy, cz, _units_code(units),
     )
-    return _HEADER.pack(MAGIC, WIRE_VERSION, KIND_HEADING) + body
+    return _HEADER.pack(MAGIC, HEADING_VERSION, KIND_HEADING) + body
 
 
 def _decode_heading_body(b: bytes) -> HeadingOutput:
@@ -550,7 +571,8 @@ def _decode_heading_body(b: bytes) -> HeadingOutput:
     t, seq, flags, state, h, th, unc, cx, cy, cz, units = _HEADING_BODY.unpack_from(
         b, _HEADER.size
     )
-    if flags & _FLAGS_RESERVED:
+    # a version 1 frame has no disturbed bit: its bit 5 is reserved
+    if flags & (_FLAGS_RESERVED if b[2] == 1 else _FLAGS_RESERVED_V2):
         raise WireError(
             f"{ctx}: reserved flag bits set (flags = 0x{flags:02x})",
             reason=WireReason.BAD_VALUE,
@@ -582,6 +604,7 @@ def _decode_heading_body(b: bytes) -> HeadingOutput:
         t_s=t, seq=seq, heading_deg=heading, true_heading_deg=true_heading,
         uncertainty_deg=uncertainty, state=_STATE_NAMES[state], field=fld,
         units=_UNITS_NAMES[units], level_assumed=bool(flags & FLAG_LEVEL_ASSUMED),
+        disturbed=bool(flags & FLAG_DISTURBED),
     )
 
 
@@ -850,7 +873,7 @@ def _heading_fast_ok(out: HeadingOutput) -> bool:
     """``_fast_common`` and the heading's own values: finite floats or None, a bool."""
     return (_fast_common(out) and _finite_or_none(out.heading_deg)
             and _finite_or_none(out.true_heading_deg) and _finite_or_none(out.uncertainty_deg)
-            and type(out.level_assumed) is bool)
+            and type(out.level_assumed) is bool and type(out.disturbed) is bool)
 
 
 def _heading_json_fast(out: HeadingOutput) -> bytes | None:
@@ -862,35 +885,70 @@ def _heading_json_fast(out: HeadingOutput) -> bytes | None:
             "t": out.t_s, "seq": out.seq, "heading_deg": out.heading_deg,
             "true_heading_deg": out.true_heading_deg, "uncertainty_deg": out.uncertainty_deg,
             "state": out.state, "field": out.field, "units": out.units,
-            "level_assumed": out.level_assumed,
+            "level_assumed": out.level_assumed, "disturbed": out.disturbed,
         })
     except orjson.JSONEncodeError:  # units not UTF-8-encodable: the strict path escapes it
         return None
 
 
+def _covariance_fast_ok(c: Any) -> bool:
+    if c is None:
+        return True
+    if type(c) is not tuple or len(c) != 9:
+        return False
+    for v in c:
+        if type(v) is not float or not math.isfinite(v):
+            return False
+    return True
+
+
+def _enc_covariance(value: Any, ctx: str) -> list[float] | None:
+    """A 3x3 covariance as 9 finite numbers row-major, or None."""
+    if value is None:
+        return None
+    try:
+        items = list(value)
+    except TypeError:
+        raise WireError(f"{ctx}: field_covariance must be 9 numbers, got {_short(value)}",
+                        reason=WireReason.BAD_VALUE) from None
+    if len(items) != 9:
+        raise WireError(f"{ctx}: field_covariance must be 9 numbers, got {len(items)}",
+                        reason=WireReason.BAD_VALUE)
+    return [_enc_float(v, ctx, f"field_covariance[{i}]") for i, v in enumerate(items)]
+
+
 def compensated_to_json(out: HeadingOutput) -> bytes:
     """Compensated-field JSON form: ``{"t", "seq", "field": [cx, cy, cz] | null,
-    "units", "state"}`` (the field in ``units``, body frame FRD)."""
-    if _fast_common(out):
+    "units", "state"}`` (the field in ``units``, body frame FRD), plus
+    ``"covariance": [9 numbers row-major]`` in ``units`` squared when estimated."""
+    if _fast_common(out) and _covariance_fast_ok(out.field_covariance):
+        obj = {"t": out.t_s, "seq": out.seq, "field": out.field, "units": out.units,
+               "state": out.state}
+        if out.field_covariance is not None:
+            obj["covariance"] = out.field_covariance
         try:
-            return orjson.dumps({"t": out.t_s, "seq": out.seq, "field": out.field,
-                                 "units": out.units, "state": out.state})
+            return orjson.dumps(obj)
         except orjson.JSONEncodeError:  # see _heading_json_fast
             pass
     ctx = "compensated_to_json"
     _check_type(out, HeadingOutput, ctx)
-    return _dumps({
+    obj = {
         "t": _enc_float(out.t_s, ctx, "t_s"),
         "seq": _enc_uint(out.seq, ctx, "seq", _UINT32_MAX),
         "field": None if out.field is None else list(_enc_vec(out.field, ctx, "field",
                                                               f32=False)),
         "units": _enc_units(out.units, ctx),
         "state": _enc_state(out.state, ctx),
-    })
+    }
+    cov = _enc_covariance(out.field_covariance, ctx)
+    if cov is not None:
+        obj["covariance"] = cov
+    return _dumps(obj)
 
 
 def heading_to_json(out: HeadingOutput) -> bytes:
-    """The heading JSON form of CONVENTIONS.md, plus the extra key "level_assumed"."""
+    """The heading JSON form of CONVENTIONS.md, plus the keys "level_assumed" and
+    "disturbed" (bool)."""
     fast = _heading_json_fast(out)
     return fast if fast is not None else _heading_to_json_strict(out)
 
@@ -909,6 +967,7 @@ def _heading_to_json_strict(out: HeadingOutput) -> bytes:
         "field": fld,
         "units": _enc_units(out.units, ctx),
         "level_assumed": bool(out.level_assumed),
+        "disturbed": bool(out.disturbed),
     }
     return _dumps(obj)
 
@@ -917,7 +976,8 @@ def heading_from_json(data: bytes | str) -> HeadingOutput:
     """HeadingOutput from the heading JSON form; WireError if it is not valid.
 
     All keys of the contract must be present (values may be null where allowed);
-    "level_assumed" is optional (default true), other keys are ignored.
+    "level_assumed" is optional (default true), "disturbed" optional (default
+    false: a sender that predates it flagged nothing), other keys are ignored.
     """
     ctx = "heading JSON"
     obj = _json_object(data, ctx)
@@ -950,9 +1010,16 @@ def heading_from_json(data: bytes | str) -> HeadingOutput:
             f"{ctx}: level_assumed must be true or false, got {_json_type(level)}",
             reason=WireReason.BAD_VALUE,
         )
+    disturbed = obj.get("disturbed", False)
+    if not isinstance(disturbed, bool):
+        raise WireError(
+            f"{ctx}: disturbed must be true or false, got {_json_type(disturbed)}",
+            reason=WireReason.BAD_VALUE,
+        )
     return HeadingOutput(
         t_s=t, seq=seq, heading_deg=heading, true_heading_deg=true_heading,
         uncertainty_deg=unc, state=state, field=fld, units=units, level_assumed=level,
+        disturbed=disturbed,
     )
 
 
