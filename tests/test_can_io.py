@@ -79,6 +79,7 @@ EXPECTED = {
             "state": (48, 4, False, 1, 0, 15),
             "heading_valid": (52, 1, False, 1, 0, 1),
             "level_assumed": (53, 1, False, 1, 0, 1),
+            "disturbed": (54, 1, False, 1, 0, 1),
             "counter": (56, 8, False, 1, 0, 255),
         },
     ),
