@@ -62,7 +62,7 @@ CONTRACT_KEYS = {"t", "seq", "heading_deg", "true_heading_deg", "uncertainty_deg
                  "field", "units"}
 #: Besides the contract's keys the heading says when no accelerometer sample was
 #: available ("Without an accelerometer ... the output says so", CONVENTIONS.md).
-EXTRA_HEADING_KEYS = {"level_assumed"}
+EXTRA_HEADING_KEYS = {"level_assumed", "disturbed"}
 RECORD_KEYS = {"format", "offset", "matrix", "field_strength", "units", "convention",
                "seed_model", "quality", "state", "created"}
 STATES = {"collecting", "converging", "accepted", "rejected"}
@@ -672,7 +672,7 @@ def test_binary_encoding_out_and_binary_or_json_in(tmp_path) -> None:
     assert len(got) == n
     outs = []
     for _, payload, encoding in got:
-        assert encoding == "zenoh/bytes;magsphere.heading/1"
+        assert encoding == "zenoh/bytes;magsphere.heading/2"
         assert payload[:2] == wire.MAGIC and len(payload) == wire.FRAME_SIZES[wire.KIND_HEADING]
         outs.append(wire.decode_heading(payload))
     assert [o.seq for o in outs] == list(range(n))
