@@ -298,3 +298,18 @@ def test_replay_uses_the_gyro_columns(tmp_path) -> None:
     np.testing.assert_allclose(_column(aided, "uncertainty_deg"), want_s, rtol=1e-4,
                                atol=1e-6)
     assert np.nanmax(np.abs(_wrap(h - _column(plain, "heading_deg")))) > 0.1
+
+
+def test_ros2_calibrated_field_covariance_is_the_samples_own() -> None:
+    """imu/mag_calibrated: the output's FRD covariance (uT^2) as FLU in T^2."""
+    import types
+
+    from magsphere.ros2_frontend import Ros2Frontend
+
+    cov = (4.0, 0.5, 0.25, 0.5, 9.0, -0.75, 0.25, -0.75, 16.0)  # uT^2, FRD
+    fake = types.SimpleNamespace(scale=1e6, _sigma=0.3)  # uT per T; the fallback sigma
+    got = np.array(Ros2Frontend._field_covariance(fake, _out(False, cov))).reshape(3, 3)
+    r = np.diag([1.0, -1.0, -1.0])  # FRD <-> FLU
+    np.testing.assert_allclose(got, r @ np.array(cov).reshape(3, 3) @ r.T * 1e-12, rtol=1e-12)
+    iso = Ros2Frontend._field_covariance(fake, _out(False))  # none: the calibration's
+    assert iso == pytest.approx((0.09e-12, 0, 0, 0, 0.09e-12, 0, 0, 0, 0.09e-12))
