@@ -313,3 +313,21 @@ def test_ros2_calibrated_field_covariance_is_the_samples_own() -> None:
     np.testing.assert_allclose(got, r @ np.array(cov).reshape(3, 3) @ r.T * 1e-12, rtol=1e-12)
     iso = Ros2Frontend._field_covariance(fake, _out(False))  # none: the calibration's
     assert iso == pytest.approx((0.09e-12, 0, 0, 0, 0.09e-12, 0, 0, 0, 0.09e-12))
+
+
+def test_the_former_gyro_table_still_loads_with_its_keys_moved(caplog) -> None:
+    from magsphere.online.config import ConfigError
+
+    from magsphere.service_config import config_from_document
+
+    cfg = config_from_document({"gyro": {"bias_walk_rad_s": 3e-4, "gate_sigmas": 5.0,
+                                         "max_rejections": 10}})
+    assert cfg.output.stage.attitude.gyro_bias_walk_rad_s_rt_s == 3e-4
+    assert cfg.output.stage.innovation_gate_sigmas == 5.0
+    assert "max_rejections is no longer used" in caplog.text
+    # the new name wins over the old one
+    cfg = config_from_document({"gyro": {"gate_sigmas": 5.0},
+                                "output": {"stage": {"innovation_gate_sigmas": 6.0}}})
+    assert cfg.output.stage.innovation_gate_sigmas == 6.0
+    with pytest.raises(ConfigError, match="gate_sigma"):
+        config_from_document({"gyro": {"gate_sigma": 5.0}})
