@@ -37,7 +37,11 @@ from magsphere import vehicle_id
 from magsphere.online.config import EstimatorConfig
 from magsphere.online.estimator import OnlineCalibrator
 from magsphere.online.heading import magnetic_heading_deg_scalar, true_heading_deg_scalar
-from magsphere.online.output_stage import HeadingOutputStage, OutputStageConfig
+from magsphere.online.output_stage import (
+    DisturbanceReason,
+    HeadingOutputStage,
+    OutputStageConfig,
+)
 from magsphere.online.spread_record import spread_for
 from magsphere.online.types import (
     AccelSample,
@@ -214,6 +218,9 @@ class VehiclePipeline:
         self._stage_cal: Calibration | None = None
         #: Calibrations put into force without a spread of their own (the fallback).
         self.spread_fallbacks = 0
+        #: Flagged headings by the check that fired (DisturbanceReason codes).
+        self.disturbed_by: dict[str, int] = {
+            r.value: 0 for r in DisturbanceReason if r is not DisturbanceReason.NONE}
         self.counters: dict[str, int] = {
             "mag_in": 0, "accel_in": 0, "gyro_in": 0, "headings_out": 0, "level_assumed": 0,
             "persisted": 0, "persist_failures": 0, "mag_out_of_order": 0,
@@ -623,6 +630,7 @@ class VehiclePipeline:
         heading, unc, disturbed = est.heading_deg, est.uncertainty_deg, est.disturbed
         if disturbed:
             self.counters["disturbed"] += 1
+            self.disturbed_by[est.reason.value] += 1
             if (g is None and self.checks.field_tolerance
                     and self._field_off(cal, c[0], c[1], c[2])):
                 # far off F with no gyro to coast on: the heading says nothing; withheld,
@@ -664,7 +672,8 @@ class VehiclePipeline:
         }
         if self.stage is not None:
             st = self.stage
-            d["output_stage"] = {"disturbed": st.n_disturbed, "coast_resets": st.n_coast_resets,
+            d["output_stage"] = {"disturbed": st.n_disturbed, "by_reason": dict(self.disturbed_by),
+                                 "coast_resets": st.n_coast_resets,
                                  "spread_fallbacks": self.spread_fallbacks,
                                  "gyro": self._use_gyro}
         return d

@@ -208,7 +208,8 @@ def test_gyro_fusion_coasts_through_a_magnetic_transient(tmp_path):
     flagged = np.array([o.disturbed for o in outs])
     assert p.stage.n_disturbed > 0 and flagged[burst].mean() > 0.5
     assert np.max(np.abs(err[burst])) < 10.0
-    assert p.status()["output_stage"]["disturbed"] == p.stage.n_disturbed
+    st = p.status()["output_stage"]
+    assert st["disturbed"] == p.stage.n_disturbed == sum(st["by_reason"].values())
 
 
 def test_every_counter_of_the_vehicle_is_in_its_status(tmp_path):
