@@ -296,8 +296,9 @@ class ChecksSection:
     #: Relative tolerance of |corrected field| around the calibration's field strength:
     #: outside [1 - tol, 1 + tol] the field is disturbed and the heading of that sample
     #: is published as null ("heading_withheld_field"; the sample still goes to the
-    #: estimator, which gates it itself). Not applied with gyro fusion (the filter
-    #: rejects such transients). 0 = no check.
+    #: estimator, which gates it itself; the output says disturbed). Not applied to
+    #: a sample the output stage's gyro-aided filter answers (it coasts through).
+    #: 0 = no check.
     field_tolerance: float = 0.15
     #: Sensor id of the vehicle's magnetometer; raw samples with another id are
     #: skipped ("mag_wrong_sensor"). -1 = the id of the vehicle's first raw sample.
