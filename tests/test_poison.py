@@ -151,7 +151,7 @@ def _genuine(tmp_path, seed=3):
 
 def _settings(tmp_path, **kw) -> VehicleSettings:
     base = dict(vehicle="v1", state_dir=str(tmp_path), field_strength=F, units="uT",
-                convention="symmetric", estimator=EstimatorConfig(), gyro=None,
+                convention="symmetric", estimator=EstimatorConfig(), use_gyro=False,
                 declination_deg=None, pair_max_gap_s=0.2)
     base.update(kw)
     return VehicleSettings(**base)
