@@ -17,7 +17,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from . import accel_moments, decision, plane, quadric
+from . import accel_moments, decision, observability, plane, quadric
 from .config import EstimatorConfig
 from .extraction import calibration_from_ellipsoid, symmetric_sqrt
 from .information import InformationState
@@ -78,20 +78,26 @@ class CandidateFitter:
     """Fits and measures candidates for one estimator (its output units and convention)."""
 
     def __init__(self, config: EstimatorConfig, field_strength: float | None, units: str,
-                 convention: str) -> None:
+                 convention: str, inclination_deg: float | None = None) -> None:
         self.config = config
         self.field_strength = field_strength
         self.units = units
         self.convention = convention
+        #: the field's inclination (deg, positive down) when known (given, or the World
+        #: Magnetic Model's at a configured location): the dip prior that pins an
+        #: unobserved vertical offset (online.observability)
+        self.inclination_deg = inclination_deg
 
     def best(self, info: InformationState, n_fit: int, coverage: float,
              pos: int) -> tuple[decision.FitFigures, Calibration | None]:
         """Fit the models the coverage allows, richest first; the first that passes wins.
 
         When none passes, the richest model's figures are returned, so its
-        reason is the one reported.
+        reason is the one reported; but a model refused as not observable wins
+        over that (its message names the fix: tilt, or give the inclination).
         """
         first: tuple[decision.FitFigures, Calibration | None] | None = None
+        unobserved: tuple[decision.FitFigures, Calibration | None] | None = None
         full_fit_error: float | None = None
         for model in self.allowed_models(info, coverage):
             cand = self.measure(info, n_fit, pos, model, coverage, full_fit_error)
@@ -102,6 +108,10 @@ class CandidateFitter:
                 return cand, cal
             if first is None:
                 first = (cand, cal)
+            if unobserved is None and cand.not_observable:
+                unobserved = (cand, cal)
+        if unobserved is not None:
+            return unobserved
         return first if first is not None else (decision.FitFigures(n_fit, None, coverage), None)
 
     def allowed_models(self, info: InformationState, coverage: float) -> list[FitModel]:
@@ -178,6 +188,21 @@ class CandidateFitter:
                 e_aided, _ = quadric.ellipsoid_from_theta(aided, info.x0, info.scale)
             if e_aided is not None:
                 theta, e, tilt_aided = aided, e_aided, True
+        # observability: the weakest offset/radius combination; a vertical one is
+        # pinned by the dip prior when the inclination is known, else refused
+        obs = observability.analyse(theta, zff, float(z[quadric.I_ONE, quadric.I_ONE]), model)
+        basis = quadric.subspace(model)
+        dip_prior = False
+        if obs is not None and obs.excitation < cfg.min_offset_excitation:
+            pinned = None
+            if self.inclination_deg is not None and model is not FitModel.ELLIPSOID and (
+                    obs.vertical):
+                pinned = self._pin_by_dip(info, zc, theta, model)
+            if pinned is None:
+                return figures(n_fit, model, coverage, condition=math.inf,
+                               not_observable=self._not_observable_text(obs, model))
+            theta, zff, basis, e = pinned
+            dip_prior, tilt_aided = True, False
         d = 1.0 / np.sqrt(np.diag(zff))
         eig = np.linalg.eigvalsh(zff * d[:, None] * d[None, :])
         condition = float(eig[-1] / eig[0]) if eig[0] > 0 else math.inf
@@ -186,7 +211,7 @@ class CandidateFitter:
         cu = -np.linalg.solve(a, b)
         rho2 = float(cu @ a @ cu - c)
         fit_error = math.sqrt(sigma2) / (2.0 * rho2)
-        unc = self.heading_uncertainty(theta, zff, sigma2, model)
+        unc = self.heading_uncertainty(theta, zff, sigma2, model, basis)
         if model is not FitModel.ELLIPSOID:
             # what the restricted model cannot explain (beyond the full model's
             # residual, i.e. the noise) turns into heading error of about the same
@@ -194,28 +219,80 @@ class CandidateFitter:
             floor = 0.0 if full_fit_error is None else full_fit_error
             model_error = math.sqrt(max(fit_error * fit_error - floor * floor, 0.0))
             unc = math.hypot(unc, cfg.restricted_model_error_factor * math.degrees(model_error))
+        validity = None
+        if model is not FitModel.ELLIPSOID:
+            # a restricted model is valid near the attitudes it was fitted on
+            validity = (info.max_tilt_deg if info.accel_weight >= cfg.min_samples
+                        and info.max_tilt_deg is not None
+                        else observability.tilt_from_field(info.z, theta))
         return figures(
             n_fit, model, coverage, ellipsoid=e, condition=condition,
             fit_error=fit_error, heading_uncertainty_deg=unc, tilt_aided=tilt_aided,
+            observability=obs, dip_prior=dip_prior, validity_tilt_deg=validity,
         )
 
+    def _pin_by_dip(self, info: InformationState, zc: np.ndarray, theta: np.ndarray,
+                    model: FitModel
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, object] | None:
+        """Solve ``model`` again with the centre's z set by the dip prior (the known
+        inclination, a level vehicle) and the nominal z scale: (theta, reduced
+        information, its basis, ellipsoid), or None when it cannot be done.
+
+        The z scale stays nominal (A_zz = 1, as the plane model's), even with an
+        accelerometer: the tilts of a level drive determine it to no better than
+        +-6-15 % (a regression of the dip on them, errors in variables corrected with
+        the true noise, on a perfect sensor), against an exact nominal scale on
+        such a sensor. With the nominal scale the pinned offset is the effective one
+        that makes the level field right (c_z = V at level); a z scale off by k moves
+        c_z by k H sin(tilt), small within the tilt seen (the record's validity)."""
+        zff = None
+        for _ in range(3):  # the horizontal radius moves a little with the centre z
+            cz = observability.dip_pinned_centre_z(info.z, theta, self.inclination_deg, 1.0)
+            if cz is None:
+                return None
+            try:
+                theta, zff = observability.solve_with_centre_z(zc, model, cz)
+            except np.linalg.LinAlgError:
+                return None
+        e, _ = quadric.ellipsoid_from_theta(theta, info.x0, info.scale)
+        if e is None or zff is None:
+            return None
+        s = quadric.subspace(model)
+        keep = [i for i in range(s.shape[1]) if s[7, i] == 0.0]  # all but the r column
+        return theta, zff, s[:, keep], e
+
+    def _not_observable_text(self, obs: observability.Observability, model: FitModel) -> str:
+        """Why a fit is refused as not observable, with the fix."""
+        what = ("vertical axis not excited" if obs.vertical
+                else "an offset direction not excited")
+        fix = ("tilt the sensor, or give the field strength and inclination / a location"
+               if obs.vertical and model is not FitModel.ELLIPSOID
+               else "turn the sensor through more directions")
+        return (f"{what} ({obs.names} trade off: excitation {100 * obs.excitation:.2f} % < "
+                f"{100 * self.config.min_offset_excitation:.2f} % of the field): {fix}")
+
     def heading_uncertainty(
-        self, theta: np.ndarray, zff: np.ndarray, sigma2: float, model: FitModel
+        self, theta: np.ndarray, zff: np.ndarray, sigma2: float, model: FitModel,
+        basis: np.ndarray | None = None,
     ) -> float:
         """1-sigma heading error (deg) left by the fit's coefficient uncertainty.
 
         Linear propagation along the principal axes of the coefficient covariance
         (one-sigma steps), evaluated for a level vehicle at ``uncertainty_headings``
-        headings in a field of the configured reference inclination.
+        headings in a field of the configured reference inclination (the known
+        inclination when one is given). ``basis`` (9, k): the coefficients ``zff`` is
+        the information of (default: the model's subspace).
         """
         cov = sigma2 * np.linalg.inv(zff)
         w, v = np.linalg.eigh(0.5 * (cov + cov.T))
-        steps = quadric.subspace(model) @ (v * np.sqrt(np.clip(w, 0.0, None)))
+        s = quadric.subspace(model) if basis is None else basis
+        steps = s @ (v * np.sqrt(np.clip(w, 0.0, None)))
         maps = unit_maps(np.vstack([theta, theta + steps.T]))
         if maps is None:
             return math.inf
         centres, ws = maps
-        inc = math.radians(self.config.reference_inclination_deg)
+        inc = math.radians(self.config.reference_inclination_deg
+                           if self.inclination_deg is None else self.inclination_deg)
         k = self.config.uncertainty_headings
         psi = np.linspace(0.0, 2 * math.pi, k, endpoint=False)
         c = np.column_stack(
@@ -250,6 +327,17 @@ class CandidateFitter:
         extra: dict = {}
         if cand.model is FitModel.PLANE:
             extra["plane_z_row"] = "accelerometer" if cand.tilt_aided else "nominal"
+        if cand.validity_tilt_deg is not None:
+            extra["validity"] = {"max_tilt_deg": round(float(cand.validity_tilt_deg), 2)}
+        if cand.observability is not None:
+            obs = cand.observability
+            extra["observability"] = {
+                "excitation": float(obs.excitation), "weakest": obs.names,
+                "vertical_offset": ("inclination prior" if cand.dip_prior
+                                    else "observed"),
+            }
+            if cand.dip_prior:
+                extra["observability"]["inclination_deg"] = float(self.inclination_deg)
         cal = self._with_alignment(info, cal, extra)
         return replace(cal, extra={**cal.extra, **extra})
 

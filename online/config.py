@@ -188,6 +188,13 @@ class EstimatorConfig:
         "Plane model only: the body-z component of the field must vary by at least this "
         "fraction of the field strength (standard deviation), i.e. the vehicle must roll or "
         "pitch a little, or the z offset is not observable.")
+    min_offset_excitation: float = _setting(0.03, "models", _UNIT,
+        "Observability (online.observability): the weakest combination of offset and field "
+        "radius must change |corrected| / F by at least this RMS fraction per unit move "
+        "(relative to F), else the data do not determine it and the fit is refused with "
+        "reason 'not observable' (or, for a level vehicle with the inclination given, "
+        "pinned by the dip). Measured: level drives (tilt <= 5 deg) 0.004-0.016, +-20 deg "
+        "of tilt 0.076, a figure-8 0.18.")
     restricted_model_error_factor: float = _setting(3.0, "models", _POS,
         "Plane and sphere models: what they leave unexplained beyond the full model's "
         "residual (relative magnitude error) is counted as this many radians of heading "

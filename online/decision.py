@@ -10,7 +10,9 @@ candidate did.
 
 - COLLECTING: fewer than ``min_samples`` used, or coverage too low for any model;
 - CONVERGING: a model is supported but its information is not yet well conditioned
-  (or the heading uncertainty is too large);
+  (or the heading uncertainty is too large), or the data leave an offset/radius
+  combination undetermined (NOT_OBSERVABLE: a level ring's vertical offset, see
+  :mod:`online.observability`; the message names the fix);
 - REJECTED: the candidate is not an ellipsoid (not finite, not positive definite,
   radius not positive) or fits badly (fit error), and no calibration is in force;
 - ACCEPTED: a calibration is in force. A later candidate replaces it only when it
@@ -59,6 +61,13 @@ class FitFigures:
     current_recent_error: float = math.inf
     tilt_aided: bool = False
     no_excitation: str = ""  # what the data do not excite (empty: nothing missing)
+    #: the offset/radius combination the data do not determine and the fix (empty: none)
+    not_observable: str = ""
+    #: the weakest offset/radius combination (online.observability), None: not analysed
+    observability: object | None = None
+    dip_prior: bool = False  # the vertical offset was pinned by the known inclination
+    #: restricted models: the largest tilt (deg) of the attitudes seen (record validity)
+    validity_tilt_deg: float | None = None
     final: bool = False  # the end-of-stream evaluation
 
 
@@ -92,6 +101,11 @@ def decide(
     if cand.not_ellipsoid is not None:
         return Decision(EstimatorState.REJECTED, cand.not_ellipsoid,
                         f"{model.value} fit {cand.not_ellipsoid_detail}", model)
+    if cand.not_observable:
+        return Decision(
+            EstimatorState.CONVERGING, Reason.NOT_OBSERVABLE,
+            f"{model.value} fit: {cand.not_observable}", model,
+        )
     if cand.no_excitation:
         return Decision(
             EstimatorState.CONVERGING, Reason.ILL_CONDITIONED,

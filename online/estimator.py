@@ -74,6 +74,11 @@ class OnlineCalibrator:
     units : unit of F, recorded in the calibration.
     convention : "symmetric" (default) or "seed" (the paper's K^-1).
     initial : a calibration to start from (warm start); it is in force at once.
+    inclination_deg : the field's inclination (deg, positive down) when known (given,
+        or the World Magnetic Model's at the vehicle's location, passed in by the
+        application): a level drive's vertical offset, which the data do not
+        determine, is then pinned by the dip (:mod:`online.observability`); without
+        it such a fit is refused with reason NOT_OBSERVABLE.
     """
 
     def __init__(
@@ -84,6 +89,7 @@ class OnlineCalibrator:
         units: str = "uT",
         convention: str = "symmetric",
         initial: Calibration | None = None,
+        inclination_deg: float | None = None,
     ) -> None:
         self.config = cfg = config or EstimatorConfig()
         if convention not in ("symmetric", "seed"):
@@ -92,7 +98,13 @@ class OnlineCalibrator:
             math.isfinite(field_strength) and field_strength > 0
         ):
             raise ValueError(f"field_strength must be a positive number, got {field_strength!r}")
+        if inclination_deg is not None and not (
+            math.isfinite(inclination_deg) and -90.0 < inclination_deg < 90.0
+        ):
+            raise ValueError(f"inclination_deg must be a number in (-90, 90), got "
+                             f"{inclination_deg!r}")
         self.field_strength = field_strength
+        self.inclination_deg = inclination_deg
         self.units = units if field_strength is not None else "raw"
         self.convention = convention
         # collaborators
@@ -100,7 +112,8 @@ class OnlineCalibrator:
         self._gate = Gate(cfg)
         self._intake = Intake(cfg)
         self._recent = RecentRing(cfg.recent_samples)
-        self._fitter = CandidateFitter(cfg, field_strength, self.units, convention)
+        self._fitter = CandidateFitter(cfg, field_strength, self.units, convention,
+                                       inclination_deg)
         self._drift = DriftTracker(cfg)
         # per-sample path: samples waiting to be handled as a block
         self._buf: list[tuple[float, float, float, float, float, float]] = []

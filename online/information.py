@@ -67,6 +67,10 @@ class InformationState:
         self.prior_coverage = 0.0  # data coverage of the fit the prior was anchored on
         self.ref_pos = 0
         self.snapshot: tuple[np.ndarray, int] | None = None
+        #: Largest tilt (deg from level, from the gravity direction) of the samples
+        #: folded since the last restart; None before any with a gravity direction.
+        #: A restricted model is valid within it (its record's validity).
+        self.max_tilt_deg: float | None = None
 
     # ------------------------------------------------------------ start
     def start(self, first: np.ndarray) -> None:
@@ -141,6 +145,11 @@ class InformationState:
         self.z += quadric.information(u, w)
         self.coverage.add(raw, w)
         if gravity is not None and np.any(gravity):
+            g = acc[gravity]
+            cos_tilt = -g[:, 2] / np.linalg.norm(g, axis=1)
+            tilt = math.degrees(math.acos(min(1.0, max(-1.0, float(np.min(cos_tilt))))))
+            self.max_tilt_deg = tilt if self.max_tilt_deg is None else max(self.max_tilt_deg,
+                                                                            tilt)
             r = accel_moments.rows(u[gravity], acc[gravity])
             if w is None:
                 self.moments += r.T @ r
@@ -228,6 +237,7 @@ class InformationState:
         self.z_prior = None
         self.prior_coverage = 0.0
         self.coverage = CoverageMap(self.x0)
+        self.max_tilt_deg = None
 
     def reseed(self, inliers: np.ndarray, center: np.ndarray) -> None:
         """Restart from the samples ``inliers`` (N, 3) alone, unweighted, with the
@@ -238,6 +248,7 @@ class InformationState:
         self.moments = np.zeros_like(self.moments)
         self.coverage = CoverageMap(center)
         self.coverage.add(inliers)
+        self.max_tilt_deg = None
 
     def renormalise(self, pos: int) -> None:
         """Move the normalisation to the current centre and radius when they drifted

@@ -75,6 +75,9 @@ class Reason(enum.StrEnum):
     NOT_FINITE = "not finite"
     WARM_START = "warm start"
     FIELD_CHANGED = "field changed"
+    #: an offset/radius combination the data do not determine (a level ring's
+    #: vertical offset): the message names the fix (tilt, or give the inclination)
+    NOT_OBSERVABLE = "not observable"
 
 
 @dataclass(frozen=True, slots=True)
