@@ -30,7 +30,7 @@ import math
 import os
 import sys
 from collections.abc import Iterator
-from datetime import UTC, datetime
+from datetime import UTC, date, datetime
 from typing import Any
 
 import numpy as np
@@ -216,6 +216,62 @@ def _field_settings(
     return None, "uT"
 
 
+def _inclination(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (math.isfinite(value) and -90.0 < value < 90.0):
+        raise argparse.ArgumentTypeError(f"must be in (-90, 90) deg, got {text!r}")
+    return value
+
+
+def _location(text: str) -> tuple[float, float, float]:
+    parts = text.split(",")
+    try:
+        values = [float(v) for v in parts]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not LAT,LON[,ALT_M]: {text!r}") from None
+    if len(values) not in (2, 3) or not all(math.isfinite(v) for v in values):
+        raise argparse.ArgumentTypeError(f"not LAT,LON[,ALT_M]: {text!r}")
+    if not (-90.0 <= values[0] <= 90.0 and -180.0 <= values[1] <= 360.0):
+        raise argparse.ArgumentTypeError(f"latitude or longitude out of range: {text!r}")
+    return values[0], values[1], values[2] if len(values) == 3 else 0.0
+
+
+def _iso_date(text: str) -> date:
+    try:
+        return date.fromisoformat(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not YYYY-MM-DD: {text!r}") from None
+
+
+def _priors(args: argparse.Namespace) -> tuple[float | None, float | None]:
+    """(field strength uT or None, inclination deg or None) given by --inclination or,
+    from the World Magnetic Model, by --location (the field strength only when
+    --field-strength is absent). Notes on stderr say where they came from."""
+    inclination = args.inclination
+    if args.location is None:
+        if args.date is not None:
+            raise _UsageError("--date needs --location")
+        return None, inclination
+    from magsphere.geomag import GeomagError, field_at
+
+    lat, lon, alt = args.location
+    when = args.date or datetime.now(UTC).date()
+    try:
+        g = field_at(lat, lon, alt, when)
+    except GeomagError as exc:
+        raise _UsageError(f"--location: {exc}") from None
+    strength = None if args.field_strength is not None else g.intensity_ut
+    if inclination is None:
+        inclination = g.inclination_deg
+    _err(f"note: {g.model} at {lat:g}, {lon:g} on {when.isoformat()}: inclination "
+         f"{g.inclination_deg:.2f} deg, field strength {g.intensity_ut:.2f} uT"
+         + ("" if args.inclination is None else "; --inclination given, used instead"))
+    return strength, inclination
+
+
 def _counters_text(est: OnlineCalibrator) -> str:
     st = est.status
     bad_accel = int(getattr(est, "n_bad_accel", 0))
@@ -261,10 +317,14 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         _check_output(args.output, args.file, "--output")
     if args.plot is not None:
         _check_output(args.plot, args.file, "--plot")
+    wmm_strength, inclination = _priors(args)
     log, chunks = _stream_log(args)
     field_strength, units = _field_settings(args)
+    if wmm_strength is not None:
+        field_strength, units = wmm_strength, "uT"
     est = OnlineCalibrator(
-        config, field_strength=field_strength, units=units, convention=args.convention
+        config, field_strength=field_strength, units=units, convention=args.convention,
+        inclination_deg=inclination,
     )
     keep: list[LogChunk] = []  # what the report plots show (a bounded subsample)
     kept = 0
@@ -415,11 +475,14 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     if args.rerun_save is not None and os.path.realpath(args.rerun_save) == os.path.realpath(
             args.output):
         raise _UsageError("--rerun-save and --output name the same file")
+    wmm_strength, inclination = _priors(args)
     log, chunks = _stream_log(args)
     field_strength, units = _field_settings(args, initial)
+    if wmm_strength is not None and (initial is None or initial.units == "raw"):
+        field_strength, units = wmm_strength, "uT"
     est = OnlineCalibrator(
         config, field_strength=field_strength, units=units, convention=args.convention,
-        initial=initial,
+        initial=initial, inclination_deg=inclination,
     )
     if not log.has_accel:
         _err("note: no accelerometer in the log: heading_deg assumes a level sensor")
@@ -595,6 +658,24 @@ def _add_estimator_options(p: argparse.ArgumentParser) -> None:
              "raw units ('raw')",
     )
     p.add_argument(
+        "--inclination", type=_inclination, metavar="DEG",
+        help="the field's inclination (dip below the horizontal, deg, positive down): "
+             "a level drive's vertical offset, which the data alone do not determine, is "
+             "then set by the dip (without it, or --location, such a fit is refused with "
+             "reason 'not observable')",
+    )
+    p.add_argument(
+        "--location", type=_location, metavar="LAT,LON[,ALT_M]",
+        help="where the log was recorded (geodetic deg, altitude m above the WGS 84 "
+             "ellipsoid): the World Magnetic Model's inclination is used as above, and "
+             "its field strength when --field-strength is not given (needs wmm-calculator, "
+             "in the zenoh extra)",
+    )
+    p.add_argument(
+        "--date", type=_iso_date, metavar="YYYY-MM-DD",
+        help="with --location: the date of the log (default today)",
+    )
+    p.add_argument(
         "--convention", choices=("symmetric", "seed"), default="symmetric",
         help="matrix convention: symmetric square root (default) or the paper's K^-1",
     )
@@ -736,6 +817,8 @@ def _require_extras(args: argparse.Namespace) -> None:
     ``run`` checks its transport's extra itself, once its settings are read.
     """
     cmd = args.command
+    if cmd in ("fit", "replay") and getattr(args, "location", None) is not None:
+        require(f"magsphere {cmd} --location", "zenoh", ("wmm",))
     if cmd == "fit" and (args.plot is not None or args.report is not None):
         require("magsphere fit --plot/--report", "viz", ("matplotlib",))
     elif cmd == "replay" and args.rerun_save is not None:

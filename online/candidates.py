@@ -247,7 +247,9 @@ class CandidateFitter:
         c_z by k H sin(tilt), small within the tilt seen (the record's validity)."""
         zff = None
         for _ in range(3):  # the horizontal radius moves a little with the centre z
-            cz = observability.dip_pinned_centre_z(info.z, theta, self.inclination_deg, 1.0)
+            moments = info.moments if info.accel_weight >= self.config.min_samples else None
+            cz = observability.dip_pinned_centre_z(info.z, theta, self.inclination_deg,
+                                                   moments)
             if cz is None:
                 return None
             try:

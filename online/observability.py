@@ -136,19 +136,27 @@ def analyse(theta: np.ndarray, zff: np.ndarray, weight: float,
 
 
 def dip_pinned_centre_z(z: np.ndarray, theta: np.ndarray, inclination_deg: float,
-                        a_zz: float | None = None) -> float | None:
-    """Centre z (normalised units) that gives the mean corrected field the dip
-    ``inclination_deg`` for a level vehicle, the horizontal part of ``theta`` kept.
+                        moments: np.ndarray | None = None) -> float | None:
+    """Centre z (normalised units) that gives the corrected field the dip
+    ``inclination_deg``, the horizontal part of ``theta`` and a nominal z scale kept.
 
-    ``z`` is the samples' information (its moments give the mean z and the mean
-    squared horizontal radius about the centre in the metric of A's horizontal
-    block); ``a_zz`` the z scale of the metric (default: theta's own A_zz). With
-    c the corrected field, c_z / |c_h| = (z - centre_z) sqrt(A_zz) / h, so
+    With W_h = A_h^(1/2) (A's horizontal block; A_zz = 1, the plane model's nominal
+    z) and an unknown common scale s, the corrected field is
+    c = s (W_h (u_h - c_h), u_z - centre_z). Two averages fix (s, centre_z):
 
-        centre_z = mean z - tan(I) h / sqrt(A_zz),   h^2 = mean (u_h - c_h)^T A_h (u_h - c_h).
+        dip:        s mean(d . c') = sin(I),   c' = (W_h (u_h - c_h), u_z - centre_z)
+        magnitude:  s^2 mean(|c'|^2) = 1,
 
-    None when the moments are empty or the horizontal radius is not positive.
+    d the body-frame down direction: from the accelerometer moments ``moments``
+    (:mod:`online.accel_moments`) when given, so tilts do not bias the dip, else
+    (0, 0, 1), a level vehicle. Eliminating s leaves a quadratic in centre_z; the
+    root whose vertical component has the sign of sin(I) is taken (for a level ring
+    it is centre_z = mean z - tan(I) |c'_h|). Returns None when the moments are
+    empty or there is no such root.
     """
+    from .accel_moments import I_ONE, q_index
+    from .extraction import symmetric_sqrt
+
     n, su, s2 = quadric.moments(z)
     if not n > 0:
         return None
@@ -158,11 +166,33 @@ def dip_pinned_centre_z(z: np.ndarray, theta: np.ndarray, inclination_deg: float
     cov = s2 / n - np.outer(mean, mean)
     ah = a[:2, :2]
     dh = mean[:2] - cu[:2]
-    h2 = float(np.sum(ah * cov[:2, :2]) + dh @ ah @ dh)
-    azz = float(a[2, 2]) if a_zz is None else float(a_zz)
-    if not (h2 > 0 and azz > 0):
+    hh = float(np.sum(ah * cov[:2, :2]) + dh @ ah @ dh)  # mean |W_h (u_h - c_h)|^2
+    z1, z2 = float(mean[2]), float(s2[2, 2] / n)
+    if moments is not None and moments[I_ONE, I_ONE] > 0:
+        na = float(moments[I_ONE, I_ONE])
+        m = moments[I_ONE] / na  # means of q: d_i u_j, d_i, 1
+        wh = symmetric_sqrt(ah)
+        p_h = 0.0  # mean (d_x c'_x + d_y c'_y)
+        for i in range(2):
+            for j in range(2):
+                p_h += wh[i, j] * (m[q_index(i, j)] - cu[j] * m[9 + i])
+        zd, dz = float(m[q_index(2, 2)]), float(m[11])
+    else:
+        p_h, zd, dz = 0.0, z1, 1.0
+    sin_i = math.sin(math.radians(inclination_deg))
+    # (p_h + zd - dz x)^2 = sin^2 I (hh + z2 - 2 z1 x + x^2), x = centre_z
+    e = p_h + zd
+    qa = dz * dz - sin_i * sin_i
+    qb = -2.0 * e * dz + 2.0 * sin_i * sin_i * z1
+    qc = e * e - sin_i * sin_i * (hh + z2)
+    disc = qb * qb - 4.0 * qa * qc
+    if not (hh > 0 and disc >= 0 and qa != 0):
         return None
-    return float(mean[2] - math.tan(math.radians(inclination_deg)) * math.sqrt(h2 / azz))
+    roots = ((-qb + math.sqrt(disc)) / (2 * qa), (-qb - math.sqrt(disc)) / (2 * qa))
+    ok = [x for x in roots if (e - dz * x) * sin_i > 0]
+    if not ok:
+        return None
+    return float(min(ok, key=lambda x: abs(x - z1)))
 
 
 def solve_with_centre_z(z: np.ndarray, model: FitModel, centre_z: float,
