@@ -53,10 +53,17 @@ F_UT = 50.0
 NOISE_REL = 0.005
 CHECKPOINTS = (200, 300, 500, 750, 1000, 1500, 2000, 3000)
 QUICK_CHECKPOINTS = (200, 500, 1000, 2000, 3000)
-SCENARIOS = ("tumble", "figure8", "level_drive")
-N_SAMPLES = {"tumble": 3000, "figure8": 3000, "level_drive": 3000}
+SCENARIOS = ("tumble", "figure8", "level_drive", "level_drive_wmm")
+N_SAMPLES = {"tumble": 3000, "figure8": 3000, "level_drive": 3000, "level_drive_wmm": 3000}
 RATIO_TARGET = 1.1
 LEVEL_TARGET_DEG = 1.0
+#: level drive with a location (World Magnetic Model priors): RMS and max targets, deg
+WMM_TARGET_RMS_DEG = 0.3
+WMM_TARGET_MAX_DEG = 1.0
+#: where and when the WMM level drive is driven (Munich; the simulated field is the
+#: model's there, the estimator gets the model's inclination as its dip prior)
+WMM_LOCATION = (48.14, 11.58, 520.0)
+WMM_DATE = (2026, 6, 1)
 STAY_UNDER_DEG = 1.0
 _Q = FitQuality(0, 0.0, 0.0, 0.0, True)
 REPO_ROOT = Path(__file__).resolve().parent.parent
@@ -95,9 +102,25 @@ def simulate(scenario: str, seed: int) -> tuple[sim.Recording, bool]:
         return sim.tumble(n, rng, distortion=dist, noise_rel=NOISE_REL), False
     if scenario == "figure8":
         return sim.figure8(n, rng, distortion=dist, noise_rel=NOISE_REL), False
+    if scenario == "level_drive_wmm":
+        g = wmm_field()
+        dist = sim.Distortion.random(rng, g.intensity_ut)
+        rec = sim.level_drive(n, rng, turns=5, max_tilt_deg=5.0, distortion=dist,
+                              noise_rel=NOISE_REL, field_strength=g.intensity_ut,
+                              inclination_deg=g.inclination_deg)
+        return rec, True
     rec = sim.level_drive(n, rng, turns=5, max_tilt_deg=5.0, distortion=dist,
                           noise_rel=NOISE_REL)
     return rec, True
+
+
+def wmm_field():
+    """The World Magnetic Model's field at WMM_LOCATION on WMM_DATE."""
+    import datetime
+
+    from magsphere.geomag import field_at
+
+    return field_at(*WMM_LOCATION, datetime.date(*WMM_DATE))
 
 
 def _score(offset: np.ndarray, matrix: np.ndarray, rec: sim.Recording) -> tuple[float, float]:
@@ -121,7 +144,11 @@ def run_one(scenario: str, seed: int, checkpoints: tuple[int, ...]) -> Run:
     rec, with_accel = simulate(scenario, seed)
     raw = np.array(rec.raw)
     acc = np.array(rec.accel) if with_accel else None
-    est = OnlineCalibrator(field_strength=F_UT)
+    if scenario == "level_drive_wmm":
+        g = wmm_field()  # what `fit --location` / the service's [location] pass in
+        est = OnlineCalibrator(field_strength=g.intensity_ut, inclination_deg=g.inclination_deg)
+    else:
+        est = OnlineCalibrator(field_strength=F_UT)
     run = Run(scenario, seed)
     prev = 0
     for cp in checkpoints:
@@ -198,7 +225,7 @@ def _batch_cell(values: list[float | None]) -> str:
 
 
 def scenario_table(scenario: str, runs: list[Run], checkpoints: tuple[int, ...]) -> str:
-    with_plain = scenario == "level_drive"
+    with_plain = scenario.startswith("level_drive")
     headers = ["samples", "online RMS deg (median)", "online RMS deg (worst seed)",
                "batch RMS deg (median)"]
     if with_plain:
@@ -238,7 +265,7 @@ def summary_rows(scenario: str, runs: list[Run], final: int) -> list[list[str]]:
     pts = [r.points[final] for r in runs]
     ratios = _ratios(pts)
     reference = "fit_batch"
-    if scenario == "level_drive" and not ratios:
+    if scenario.startswith("level_drive") and not ratios:
         ratios = _ratios(pts, "plain")
         reference = "plain Li-Griffiths (fit_batch failed on every seed)"
     online = [p.online for p in pts]
@@ -249,8 +276,15 @@ def summary_rows(scenario: str, runs: list[Run], final: int) -> list[list[str]]:
     r_med = median(ratios) if ratios else None
     r_max = max(ratios) if ratios else None
     if scenario == "level_drive":
-        target = f"online RMS <= {LEVEL_TARGET_DEG:g} deg (every seed)"
-        met = all_cal and worst_rms <= LEVEL_TARGET_DEG
+        # no field strength or inclination: the vertical offset is not observable
+        target = "refused: not observable (no inclination / location)"
+        met = all(p.online is None for p in pts) and all(
+            "vertical axis not excited" in r.final_message for r in runs)
+    elif scenario == "level_drive_wmm":
+        target = (f"online RMS <= {WMM_TARGET_RMS_DEG:g} deg and max <= "
+                  f"{WMM_TARGET_MAX_DEG:g} deg (every seed)")
+        met = (all_cal and worst_rms <= WMM_TARGET_RMS_DEG
+               and worst_max <= WMM_TARGET_MAX_DEG)
     else:
         target = f"ratio <= {RATIO_TARGET:g} (every seed)"
         met = r_max is not None and len(ratios) == len(pts) and r_max <= RATIO_TARGET
@@ -330,7 +364,11 @@ def main(argv: list[str] | None = None) -> int:
         print(warning + "\n")
     print(f"Seeds 0..{seeds - 1}, noise_rel {NOISE_REL}, field {F_UT:g} uT, "
           f"`Distortion.random(rng, {F_UT:g})`; level drive: turns=5, max_tilt_deg=5, "
-          "accelerometer passed to the estimator. Errors: RMS heading error (deg) of the "
+          "accelerometer passed to the estimator; level_drive_wmm: the same drive in the "
+          f"World Magnetic Model's field at {WMM_LOCATION[0]:g}, {WMM_LOCATION[1]:g} on "
+          f"{WMM_DATE[0]}-{WMM_DATE[1]:02d}-{WMM_DATE[2]:02d}, whose field strength and "
+          "inclination the estimator is given (as `fit --location` and the service's "
+          "[location] do). Errors: RMS heading error (deg) of the "
           "calibration alone on the clean readings of the whole recording, best constant "
           "rotation removed. '-' = no calibration in force (or no ratio).\n")
     t0 = time.perf_counter()
@@ -348,7 +386,7 @@ def main(argv: list[str] | None = None) -> int:
             p = r.points[final]
             ratio = _ratios([p])
             extra = []
-            if scenario == "level_drive":
+            if scenario.startswith("level_drive"):
                 plain_ratio = _ratios([p], "plain")
                 extra = [_f(p.plain), _f(plain_ratio[0], 2) if plain_ratio else "-"]
             per_seed.append([r.seed, _f(p.online), _f(p.online_max), _f(p.batch),
@@ -360,7 +398,7 @@ def main(argv: list[str] | None = None) -> int:
         print(table(["seed", "online RMS deg", "online max deg", "batch RMS deg",
                      "ratio online/batch"]
                     + (["plain LG RMS deg", "ratio online/plain"]
-                       if scenario == "level_drive" else [])
+                       if scenario.startswith("level_drive") else [])
                     + ["state/model", "last estimator message"], per_seed))
         print()
         summary += summary_rows(scenario, runs, final)
