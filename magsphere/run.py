@@ -69,17 +69,22 @@ def main(args: argparse.Namespace) -> int:
         require("magsphere run", cfg.service.transport)
     if cfg.viz.enabled:
         require("magsphere run ([viz] enabled)", "viz", ("rerun",))
-    from magsphere.service import Service, declination_and_reason  # needs the extra
+    from magsphere.service import (  # needs the extra
+        Service,
+        declination_and_reason,
+        inclination_for,
+    )
 
     try:
         declination, true_heading_reason = declination_and_reason(cfg)
+        inclination = inclination_for(cfg)
     except (ConfigError, ValueError) as exc:
         sys.stderr.write(f"magsphere run: {exc}\n")
         return 2
     sys.setswitchinterval(cfg.service.gil_switch_interval_s)
     if cfg.service.state_dir:  # orphans of a writer killed mid-write (kill -9)
         sweep_temp_files(cfg.service.state_dir)
-    service = Service(cfg, declination_deg=declination)
+    service = Service(cfg, declination_deg=declination, inclination_deg=inclination)
     service.true_heading_reason = true_heading_reason
     transport = "ros2" if cfg.ros2.enabled else cfg.service.transport
     try:

@@ -94,10 +94,14 @@ class Service:
 
     def __init__(self, cfg: ServiceConfig, sinks: list[Sink] | None = None,
                  declination_deg: float | None = None,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic,
+                 inclination_deg: float | None = None) -> None:
         self.cfg = cfg
         self.sinks: list[Sink] = list(sinks or [])
         self.declination_deg = declination_deg
+        #: The field's inclination (deg) at the configured location (World Magnetic
+        #: Model, see inclination_for): every estimator's dip prior; None without one.
+        self.inclination_deg = inclination_deg
         self.clock = clock
         #: The same clock in integer ns (Frame.received_ns).
         self.clock_ns: Callable[[], int] = (
@@ -183,6 +187,7 @@ class Service:
             convention=svc.convention, estimator=self.cfg.estimator,
             gyro=self.cfg.gyro if svc.gyro_fusion else None,
             declination_deg=self.declination_deg, pair_max_gap_s=svc.pair_max_gap_s,
+            inclination_deg=self.inclination_deg,
             checks=self.cfg.checks, alignment=self._alignment, mount=svc.mount,
             imu_mount=svc.imu_mount,
         )
@@ -476,6 +481,31 @@ def _safe(fn, *args) -> None:
 def declination_for(cfg: ServiceConfig) -> float | None:
     """Declination (deg, east positive) from the World Magnetic Model, or None."""
     return declination_and_reason(cfg)[0]
+
+
+def inclination_for(cfg: ServiceConfig) -> float | None:
+    """Inclination (deg, positive down) from the World Magnetic Model at the configured
+    location, or None (no location, or the date outside the model's life span).
+
+    It is the estimators' dip prior: a vehicle that only drives level gets an
+    observable vertical offset from it (online.observability).
+    """
+    loc = cfg.location
+    if not loc.configured:
+        return None
+    from magsphere.geomag import GeomagError, GeomagReason, field_at
+
+    try:
+        g = field_at(loc.latitude_deg, loc.longitude_deg, loc.altitude_m, loc.when())
+    except GeomagError as exc:
+        if exc.reason is not GeomagReason.OUTSIDE_LIFE_SPAN:
+            raise
+        return None
+    if not math.isfinite(g.inclination_deg) or not -90.0 < g.inclination_deg < 90.0:
+        return None
+    log.info("inclination %.2f deg at %.4f, %.4f (%s): the dip prior of the estimators",
+             g.inclination_deg, loc.latitude_deg, loc.longitude_deg, g.model)
+    return g.inclination_deg
 
 
 def declination_and_reason(cfg: ServiceConfig) -> tuple[float | None, str | None]:

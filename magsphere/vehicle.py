@@ -177,6 +177,9 @@ class VehicleSettings:
     mount: tuple[tuple[float, ...], ...] = _IDENTITY
     #: The same for accelerometer and gyro values (``service.imu_mount``).
     imu_mount: tuple[tuple[float, ...], ...] = _IDENTITY
+    #: The field's inclination (deg) at the configured location (World Magnetic Model):
+    #: the estimator's dip prior (a level drive's vertical offset); None without one.
+    inclination_deg: float | None = None
 
 
 class VehiclePipeline:
@@ -230,6 +233,7 @@ class VehiclePipeline:
         self.estimator = OnlineCalibrator(
             settings.estimator, field_strength=settings.field_strength, units=settings.units,
             convention=settings.convention, initial=initial,
+            inclination_deg=settings.inclination_deg,
         )
         self._coef_of: Calibration | None = None  # the calibration self._coef is of
         self._coef: tuple[tuple[float, ...], tuple[float, ...]] = ((), ())
