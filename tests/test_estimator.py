@@ -245,16 +245,20 @@ def test_config_validation_names_the_key():
 
 # ---------------------------------------------------------------- fallbacks
 def test_level_drive_plane_model_with_accelerometer():
-    """3000 samples, five yaw turns, roll/pitch within +-5 deg, accelerometer in the log."""
+    """3000 samples, five yaw turns, roll/pitch within +-5 deg, accelerometer in the log,
+    the inclination given (without it the vertical offset is not observable:
+    tests/test_observability.py); the plane model keeps its nominal z row then."""
     for seed in range(3):
         rng = np.random.default_rng(seed)
         dist = sim.Distortion.random(rng, F_UT, scale_spread=0.2, max_angle_deg=5)
         rec = sim.level_drive(3000, rng, turns=5, max_tilt_deg=5.0, distortion=dist,
                               noise_rel=0.005)
-        est = _run(rec.raw, rec.accel)
+        est = OnlineCalibrator(field_strength=F_UT, inclination_deg=60.0)
+        est.update_many(rec.raw, rec.accel)
+        est.finish()
         cal = est.calibration
         assert cal is not None and cal.model is FitModel.PLANE, est.message
-        assert cal.extra["plane_z_row"] == "accelerometer"
+        assert cal.extra["plane_z_row"] == "nominal"
         err = sim.heading_error_deg(cal.offset, cal.matrix, rec)
         assert err.rms_deg <= 1.0 and err.max_deg <= 1.0, (seed, err.rms_deg, err.max_deg)
         # a plain 3-D ellipsoid fit of the same data is off by several degrees

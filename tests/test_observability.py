@@ -73,6 +73,23 @@ def test_level_ring_with_field_strength_and_inclination_is_accepted() -> None:
         assert seen <= tilt <= 1.5 * math.hypot(seen, seen), (seed, seen, tilt)
 
 
+def test_dip_against_the_accelerometer_down_removes_the_tilt_bias() -> None:
+    """A perfect sensor (no distortion, 0.5 % noise), inclination 64 deg: with the dip
+    measured against the accelerometer's down the vertical offset is within 0.2 % of F
+    on every seed; taken for a level vehicle the drive's tilts bias it by up to 4 %."""
+    errs = []
+    for seed in range(5, 13):
+        rng = np.random.default_rng(seed)
+        rec = sim.level_drive(3000, rng, turns=5, max_tilt_deg=5.0, noise_rel=0.005,
+                              inclination_deg=64.25)
+        est = OnlineCalibrator(field_strength=F, inclination_deg=64.25)
+        est.update_many(rec.raw, rec.accel)
+        est.finish()
+        assert est.candidate is not None, est.message
+        errs.append(abs(est.candidate.offset[2]) / F)  # the true offset is 0
+    assert max(errs) <= 0.002, errs
+
+
 def test_magnetometer_only_ring_with_inclination_is_accepted() -> None:
     """No accelerometer: the level dip pins the offset; the tilts of the drive (which the
     magnetometer cannot see) bias it by a few % of F, so the bound here is 5 %."""
@@ -167,14 +184,16 @@ def test_fit_location_gives_the_wmm_priors(tmp_path: Path, capsys) -> None:
 
 @pytest.mark.skipif(not (DATA / "broad_laidig2021").is_dir(), reason="../shared/data absent")
 def test_real_level_log_is_not_accepted_unrestricted() -> None:
-    """BROAD trial 11 (slow translations, the sensor held nearly level): on the old code
-    a plane fit at 32 % coverage was accepted with no validity; now the vertical offset
-    is refused as not observable, or a restricted model states its validity."""
+    """BROAD trial 11 (slow translations, the sensor held nearly level), with its
+    accelerometer: on the old code a plane fit at 32 % coverage was accepted with no
+    validity; now the vertical offset is refused as not observable, or a restricted
+    model states its validity."""
     path = DATA / "broad_laidig2021" / "11_undisturbed_slow_translation_B.csv"
     d = np.genfromtxt(path, delimiter=",", names=True)
     raw = np.column_stack([d["mx"], d["my"], d["mz"]])
+    acc = np.column_stack([d["ax"], d["ay"], d["az"]])
     est = OnlineCalibrator()
-    est.update_many(raw)
+    est.update_many(raw, acc)
     est.finish()
     cal = est.calibration
     if cal is None:
