@@ -178,7 +178,12 @@ def main(argv: list[str] | None = None) -> int:
                 (Path(args.write) / f"{name}.txt").write_text(text)
                 print(f"{name}: {digest}")
                 continue
-            ref = (Path(args.compare) / f"{name}.txt").read_text()
+            ref_path = Path(args.compare) / f"{name}.txt"
+            if not ref_path.is_file():  # a scenario the reference does not have yet
+                differ += 1
+                print(f"{name}: NEW (not in the reference; {digest})")
+                continue
+            ref = ref_path.read_text()
             if ref == text:
                 print(f"{name}: identical ({digest})")
                 continue

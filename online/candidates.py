@@ -331,7 +331,8 @@ class CandidateFitter:
             extra["plane_z_row"] = "accelerometer" if cand.tilt_aided else "nominal"
         if cand.validity_tilt_deg is not None:
             extra["validity"] = {"max_tilt_deg": round(float(cand.validity_tilt_deg), 2)}
-        if cand.observability is not None:
+        if cand.observability is not None and cand.model is not FitModel.ELLIPSOID:
+            # restricted models only: there the weakest combination is what limits them
             obs = cand.observability
             extra["observability"] = {
                 "excitation": float(obs.excitation), "weakest": obs.names,

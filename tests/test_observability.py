@@ -218,3 +218,26 @@ def test_real_sphere_fit_states_its_validity() -> None:
     else:
         assert cal.model is not FitModel.ELLIPSOID
         assert 0 < cal.extra["validity"]["max_tilt_deg"] <= 90
+
+
+def test_service_location_gives_every_vehicle_the_dip_prior(tmp_path: Path) -> None:
+    """The service's [location]: the World Magnetic Model's inclination reaches each
+    vehicle's estimator (a level drive then calibrates); none without a location."""
+    pytest.importorskip("wmm")
+    from magsphere.online.config import EstimatorConfig
+
+    from magsphere.geomag import field_at
+    from magsphere.service import inclination_for
+    from magsphere.service_config import LocationSection, ServiceConfig
+    from magsphere.vehicle import VehiclePipeline, VehicleSettings
+
+    loc = LocationSection(latitude_deg=48.14, longitude_deg=11.58, altitude_m=520.0,
+                          date="2026-06-01")
+    inc = inclination_for(ServiceConfig(location=loc))
+    g = field_at(48.14, 11.58, 520.0, datetime.date(2026, 6, 1))
+    assert inc == pytest.approx(g.inclination_deg)
+    assert inclination_for(ServiceConfig()) is None
+    settings = VehicleSettings(vehicle="v1", state_dir=None, field_strength=F, units="uT",
+                               convention="symmetric", estimator=EstimatorConfig(), gyro=None,
+                               declination_deg=None, pair_max_gap_s=0.2, inclination_deg=inc)
+    assert VehiclePipeline(settings).estimator.inclination_deg == pytest.approx(inc)
