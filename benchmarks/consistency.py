@@ -107,6 +107,10 @@ class Scenario:
     #: The stage gets the simulator's exact calibration instead of the
     #: OnlineCalibrator's (isolates the output stage from the fit).
     exact: bool = False
+    #: A level drive: the estimator is given the simulator's inclination (as
+    #: `fit --location` / the service's [location] do), without which its vertical
+    #: offset is not observable and no calibration is accepted.
+    level: bool = False
 
 
 def _bursts(rec: sim.Recording, rng: np.random.Generator) -> sim.Recording:
@@ -117,9 +121,14 @@ def _bursts(rec: sim.Recording, rng: np.random.Generator) -> sim.Recording:
     return sim.add_spikes(rec, rng, 0.01, 2.0)
 
 
+#: The simulator's inclination (deg) of the level drives, given to their estimator.
+SIM_INCLINATION_DEG = 60.0
+
+
 def _level(rng: np.random.Generator, n: int) -> sim.Recording:
     return sim.level_drive(n, rng, turns=5, max_tilt_deg=5.0, noise_rel=NOISE_REL,
-                           distortion=sim.Distortion.random(rng, F_UT))
+                           distortion=sim.Distortion.random(rng, F_UT),
+                           inclination_deg=SIM_INCLINATION_DEG)
 
 
 SCENARIOS = (
@@ -135,13 +144,13 @@ SCENARIOS = (
     Scenario("hemisphere", "hemisphere (accel)", 3000, True, False,
              lambda r, n: sim.hemisphere(n, r, distortion=sim.Distortion.random(r, F_UT),
                                          noise_rel=NOISE_REL)),
-    Scenario("level_accel", "level drive (accel)", 3000, True, False, _level),
-    Scenario("level_gyro", "level drive (accel+gyro)", 3000, True, True, _level),
-    Scenario("level_mag", "level drive (mag only)", 3000, False, False, _level),
+    Scenario("level_accel", "level drive (accel)", 3000, True, False, _level, level=True),
+    Scenario("level_gyro", "level drive (accel+gyro)", 3000, True, True, _level, level=True),
+    Scenario("level_mag", "level drive (mag only)", 3000, False, False, _level, level=True),
     Scenario("disturbed_gyro", "disturbed drive (accel+gyro)", 6000, True, True,
-             lambda r, n: _bursts(_level(r, n), r)),
+             lambda r, n: _bursts(_level(r, n), r), level=True),
     Scenario("disturbed", "disturbed drive (accel)", 6000, True, False,
-             lambda r, n: _bursts(_level(r, n), r)),
+             lambda r, n: _bursts(_level(r, n), r), level=True),
     Scenario("disturbed_gyro_exact", "disturbed drive (accel+gyro), exact calibration",
              6000, True, True, lambda r, n: _bursts(_level(r, n), r), exact=True),
     Scenario("disturbed_exact", "disturbed drive (accel), exact calibration", 6000, True,
@@ -215,13 +224,15 @@ class _Fixed:
 def run_stage(t: np.ndarray, raw: np.ndarray, accel: np.ndarray | None,
               gyro: np.ndarray | None, *, field_strength: float, config: OutputStageConfig,
               with_fusion: bool = False, fixed: Calibration | None = None,
-              initial: Calibration | None = None) -> tuple[list, int, float, list | None]:
+              initial: Calibration | None = None,
+              inclination_deg: float | None = None) -> tuple[list, int, float, list | None]:
     """(estimates, first-acceptance index or -1, s/sample, Fusion rotations or None).
 
     fixed: a calibration used throughout instead of the OnlineCalibrator's;
     initial: the OnlineCalibrator's warm start (in force at once, refined online).
     """
-    est = (OnlineCalibrator(field_strength=field_strength, initial=initial) if fixed is None
+    est = (OnlineCalibrator(field_strength=field_strength, initial=initial,
+                            inclination_deg=inclination_deg) if fixed is None
            else _Fixed(fixed))
     stage = HeadingOutputStage(config)
     seen = None
@@ -290,7 +301,8 @@ def run_scenario(sc: Scenario, seed: int, n: int) -> tuple[Run, sim.Recording]:
     out, first, cost, fus = run_stage(rec.t_s, rec.raw, rec.accel if sc.accel else None, gyro,
                                       field_strength=F_UT, config=SIM_STAGE,
                                       with_fusion=sc.gyro,
-                                      fixed=exact_calibration(rec) if sc.exact else None)
+                                      fixed=exact_calibration(rec) if sc.exact else None,
+                                      inclination_deg=SIM_INCLINATION_DEG if sc.level else None)
     h, s, d = _arrays(out)
     conv = np.zeros(len(rec), bool)
     if first >= 0:
@@ -526,7 +538,9 @@ def main(argv: list[str] | None = None) -> int:
           f"{GYRO_BIAS_RAD_S} rad/s), noise {GYRO_NOISE_RAD_S} rad/s per sample, walk "
           f"{GYRO_WALK_RAD_S_RT_S} rad/s/sqrt(s); after convergence = from {CONVERGED_S:g} s "
           "after the first acceptance; 'disturbed' = samples carrying an injected "
-          "disturbance (truth).")
+          "disturbance (truth); level and disturbed drives: the estimator is given the "
+          f"simulator's inclination ({SIM_INCLINATION_DEG:g} deg), without which a level "
+          "drive's vertical offset is not observable.")
     print()
     tab, _ = simulated_table(seeds, args.quick)
     print(tab)

@@ -168,6 +168,8 @@ def dip_pinned_centre_z(z: np.ndarray, theta: np.ndarray, inclination_deg: float
     dh = mean[:2] - cu[:2]
     hh = float(np.sum(ah * cov[:2, :2]) + dh @ ah @ dh)  # mean |W_h (u_h - c_h)|^2
     z1, z2 = float(mean[2]), float(s2[2, 2] / n)
+    if not np.all(np.linalg.eigvalsh(ah) > 0):
+        return None  # the horizontal part is no ellipse: nothing to pin
     if moments is not None and moments[I_ONE, I_ONE] > 0:
         na = float(moments[I_ONE, I_ONE])
         m = moments[I_ONE] / na  # means of q: d_i u_j, d_i, 1
