@@ -78,6 +78,25 @@ class Observability:
         return ", ".join(parts) if parts else PARAMETER_NAMES[int(np.argmax(d))]
 
 
+def _constant_derivatives() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """dA, db, dc0 / d theta (9, 3, 3), (9, 3), (9,): constant (A is linear in theta,
+    trace(A) = 3 kept: A_zz = 1 - d_xx - d_yy)."""
+    da = np.zeros((quadric.N_THETA, 3, 3))
+    da[0, 0, 0], da[0, 2, 2] = 1.0, -1.0
+    da[1, 1, 1], da[1, 2, 2] = 1.0, -1.0
+    for k, (i, j) in zip((2, 3, 4), ((0, 1), (0, 2), (1, 2)), strict=True):
+        da[k, i, j] = da[k, j, i] = 1.0
+    db = np.zeros((quadric.N_THETA, 3))
+    db[5:8] = np.eye(3)
+    dc0 = np.zeros(quadric.N_THETA)
+    dc0[8] = 1.0
+    return da, db, dc0
+
+
+_DA, _DB, _DC0 = _constant_derivatives()
+_SUBSPACE = {m: quadric.subspace(m) for m in FitModel}
+
+
 def _centre_radius_jacobian(theta: np.ndarray) -> tuple[np.ndarray, float]:
     """d (centre / rho, log rho) / d theta (4, 9), and rho, in closed form.
 
@@ -90,20 +109,13 @@ def _centre_radius_jacobian(theta: np.ndarray) -> tuple[np.ndarray, float]:
     if not rho2 > 0:
         raise ValueError("radius not positive")
     rho = math.sqrt(rho2)
-    # dA / d theta_k for the 5 shape coefficients (trace(A) = 3 kept: A_zz = 1 - d_xx - d_yy)
-    da = np.zeros((quadric.N_THETA, 3, 3))
-    da[0, 0, 0], da[0, 2, 2] = 1.0, -1.0
-    da[1, 1, 1], da[1, 2, 2] = 1.0, -1.0
-    for k, (i, j) in zip((2, 3, 4), ((0, 1), (0, 2), (1, 2)), strict=True):
-        da[k, i, j] = da[k, j, i] = 1.0
-    db = np.zeros((quadric.N_THETA, 3))
-    db[5:8] = np.eye(3)
-    dc0 = np.zeros(quadric.N_THETA)
-    dc0[8] = 1.0
-    dcu = -np.linalg.solve(a, (da @ cu + db).T)  # (3, 9)
-    drho2 = -np.einsum("i,kij,j->k", cu, da, cu) - 2.0 * db @ cu - dc0
+    da_c = _DA @ cu  # (9, 3)
+    dcu = -np.linalg.solve(a, (da_c + _DB).T)  # (3, 9)
+    drho2 = -(da_c @ cu) - 2.0 * (_DB @ cu) - _DC0
     drho = drho2 / (2.0 * rho)
-    jac = np.vstack([dcu / rho - np.outer(cu, drho) / rho2, drho / rho])
+    jac = np.empty((4, quadric.N_THETA))
+    jac[:3] = dcu / rho - np.outer(cu, drho) / rho2
+    jac[3] = drho / rho
     return jac, rho
 
 
@@ -119,7 +131,7 @@ def analyse(theta: np.ndarray, zff: np.ndarray, weight: float,
     2 rho^2); its largest eigenvalue is the inverse of the smallest marginal
     information. None when the quadric has no positive radius or zff is singular.
     """
-    s = quadric.subspace(model)
+    s = _SUBSPACE[model]
     try:
         jac, rho = _centre_radius_jacobian(theta)
         cov = np.linalg.inv(zff) * (4.0 * rho**4)
