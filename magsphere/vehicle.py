@@ -210,6 +210,9 @@ class VehicleSettings:
     fallback_calibration_sigma_deg: float = 1.0
     #: Operator confirmation of large calibration moves (``[persistence]``).
     persistence: PersistenceSection = PersistenceSection()
+    #: The field's inclination (deg) at the configured location (World Magnetic Model):
+    #: the estimator's dip prior (a level drive's vertical offset); None without one.
+    inclination_deg: float | None = None
 
 
 class VehiclePipeline:
@@ -319,7 +322,8 @@ class VehiclePipeline:
     def _new_estimator(self, initial: Calibration | None) -> OnlineCalibrator:
         s = self.settings
         return OnlineCalibrator(s.estimator, field_strength=s.field_strength, units=s.units,
-                                convention=s.convention, initial=initial)
+                                convention=s.convention, initial=initial,
+                                inclination_deg=s.inclination_deg)
 
     def persist_if_due(self) -> None:
         """Write the calibration in force when it changed (retrying after failures);
