@@ -608,6 +608,9 @@ class VehiclePipeline:
             "message": st.message,
             "model": None if cal is None else cal.model.value,
             "heading_uncertainty_deg": None if cal is None else cal.heading_uncertainty_deg,
+            # offset drift: tracked (memory mode), its latest shift in estimator{} and
+            # the switches and returns in estimator.counters{}
+            "drift_mode": st.drift_mode.value,
             # every number the estimator reports, nested records (its counters) too
             "estimator": _numbers(dataclasses.asdict(st)),
             "counters": snap.streams(),

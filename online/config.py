@@ -245,6 +245,13 @@ class EstimatorConfig:
         "quasi-static accelerometer, in a direction the calibration was fitted on) whose "
         "field dip differs from the fitted dip by more than this (deg) is an outlier: it "
         "catches disturbances that keep the magnitude.")
+    plane_gate_max_tilt_deg: float = _setting(15.0, "gates", _POS,
+        "Under a horizontal-plane calibration, a sample whose quasi-static accelerometer "
+        "shows a tilt within this (deg) gets the full model's gates (magnitude at "
+        "outlier_sigmas of the fit error, and the dip gate): near level the plane model is "
+        "the sensor's model, and the wide gate let a 0.3 F burst into the fit (a 6000-sample "
+        "level drive, heading 95 deg off). Tilted samples, or samples without an "
+        "accelerometer, keep the wide outlier_gate: the plane model does not hold there.")
     cold_outlier_gate: float = _setting(0.25, "gates", _POS,
         "Before any calibration is in force, after a fit was rejected for its fit error the "
         "fit is re-seeded robustly from the recent samples and later samples are gated "
@@ -264,6 +271,25 @@ class EstimatorConfig:
     disturbance_outlier_fraction: float = _setting(0.2, "disturbance", _UNIT,
         "A sample is held out as disturbed when more than this fraction of the window around "
         "it are outliers.")
+    spike_half_window: int = _setting(3, "disturbance", _INT0,
+        "Spike test (online.gate.spikes), before any calibration, under a sphere or plane "
+        "calibration (whose magnitude gate is wide) and while gating is suspended: a sample "
+        "farther than spike_gate_rel from both its neighbours and from the median of the "
+        "2 spike_half_window + 1 samples centred on it is an isolated spike (an outlier); "
+        "0 disables the test. At most disturbance_half_window is waited for.")
+    spike_gate_rel: float = _setting(0.25, "disturbance", _POS,
+        "... the distance, as a fraction of the field radius in raw units (the calibration "
+        "in force's, before one the scale of the information's normalisation). Smooth "
+        "motion keeps a sample on its centred median whatever the turn rate; the noise "
+        "(0.5 % of F in the simulations) is far below it.")
+    spike_spread_factor: float = _setting(8.0, "disturbance", _POS,
+        "... and more than this many times the window's own spread (the distance of its "
+        "third farthest sample from the median: one other spike is let through), with at "
+        "most one other sample of the window beyond the gate: attitudes that jump at every "
+        "sample (a shuffled or very slow-rate recording) and a sensor flipping between two "
+        "attitudes are no spikes (20 000 i.i.d. tumble attitudes, the gate at 0.25 to 3.3 "
+        "field radii: 0 false spikes, 6 at a factor of 4; the 58 spikes of a 6000-sample "
+        "level drive: all found at 4 to 10).")
     change_window: int = _setting(1000, "disturbance", _INT1,
         "Time constant (samples) of the running fraction of samples that are outliers or "
         "disturbed under the calibration in force ...")
@@ -301,6 +327,14 @@ class EstimatorConfig:
     drift_min_coverage: float = _setting(0.3, "drift", _UNIT,
         "... on samples covering at least this fraction of the 80 coarse direction cells (on "
         "a narrow arc model misfit poses as an offset shift) ...")
+    drift_min_azimuth_coverage: float = _setting(0.5, "drift", _UNIT,
+        "... (under a horizontal-plane calibration, level turns: the horizontal shift on "
+        "recent samples covering at least this fraction of the 12 azimuth sectors) ...")
+    drift_max_level_spread: float = _setting(0.1, "drift", _POS,
+        "... and under a full-ellipsoid calibration, recent samples too narrow for the 3-D "
+        "regression whose corrected direction keeps its body-z component within this "
+        "standard deviation (unit field; +-5 deg of tilt in a 60 deg field: about 0.04) are "
+        "level turns, regressed the same way ...")
     drift_misfit_factor: float = _setting(3.0, "drift", _NONNEG,
         "... and larger than this many times the model misfit: the regression's residual "
         "beyond the sample-to-sample noise (a real sensor's misfit poses as an offset shift "

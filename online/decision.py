@@ -178,6 +178,24 @@ def field_changed(bad_fraction: float) -> Decision:
     )
 
 
+def returned(cfg: EstimatorConfig, before: Calibration, before_error: float,
+             current_error: float) -> Decision | None:
+    """While the fit restarts after a field change: the calibration in force before a
+    tracked drift (``before``) goes back into force when it fits the recent samples
+    (relative RMS ``before_error``) within ``max_fit_error`` and better than the
+    calibration in force (``current_error``) by ``min_improvement``: the bias that
+    walked went away. None: it does not."""
+    if not (before_error <= cfg.max_fit_error
+            and before_error < current_error * (1.0 - cfg.min_improvement)):
+        return None
+    return Decision(
+        EstimatorState.ACCEPTED, Reason.RETURNED,
+        f"returned to the calibration in force before the offset drift: recent fit error "
+        f"{100 * before_error:.2f} % vs {100 * current_error:.2f} % of the drifted one",
+        before.model, before, replace_current=True,
+    )
+
+
 def warm_start() -> Decision:
     """The decision of a warm start: a stored calibration is in force from the start."""
     return Decision(EstimatorState.ACCEPTED, Reason.WARM_START,
@@ -192,11 +210,11 @@ def outcome(d: Decision, in_force: Calibration | None) -> tuple[EstimatorState, 
     if in_force is None:
         return d.state, d.reason, message
     if not d.replace_current and d.reason not in (
-        Reason.KEPT_CURRENT, Reason.FIELD_CHANGED, Reason.WARM_START
+        Reason.KEPT_CURRENT, Reason.FIELD_CHANGED, Reason.WARM_START, Reason.RETURNED
     ):
         message = f"kept current {in_force.model.value} calibration; candidate: {message}"
     return EstimatorState.ACCEPTED, d.reason, message
 
 
 __all__ = ["Decision", "FitFigures", "decide", "field_changed", "outcome", "recent_error",
-           "warm_start"]
+           "returned", "warm_start"]

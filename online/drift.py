@@ -30,6 +30,8 @@ from .coverage import COARSE_BANDS, COARSE_SECTORS, N_COARSE, cell_index
 
 #: Fewest recent samples for the regression (4 coefficients).
 MIN_SAMPLES = 50
+#: Azimuth sectors of the horizontal (level-turn) drift regression's coverage.
+AZIMUTH_SECTORS = 12
 #: Median of |x| for x ~ N(0, sigma^2) is 0.6745 sigma: sigma = 1.4826 median|x|.
 MEDIAN_ABS_TO_SIGMA = 1.4826
 
@@ -48,7 +50,9 @@ class OffsetShift:
     shift: np.ndarray  # (3,)
     sigmas: float  # Mahalanobis length of ``shift`` (standard errors)
     samples: int
-    coverage: float  # fraction of the 80 coarse cells the samples' directions fall in
+    #: fraction of the 80 coarse cells the samples' directions fall in (horizontal:
+    #: of the 12 azimuth sectors)
+    coverage: float
     misfit: float  # RMS of what the regression leaves beyond the sample noise (F = 1)
 
     @property
@@ -57,11 +61,16 @@ class OffsetShift:
 
 
 def offset_shift(raw: np.ndarray, offset: np.ndarray, w_unit: np.ndarray,
-                 cells: np.ndarray | None = None) -> OffsetShift | None:
+                 cells: np.ndarray | None = None, *,
+                 horizontal: bool = False) -> OffsetShift | None:
     """Regress the magnitude residuals of ``raw`` (N, 3) under the calibration
     ``corrected = w_unit @ (raw - offset)`` (|corrected| = 1 expected) on the corrected
     direction and a constant. ``cells``: the samples' coarse direction cells, when
-    the caller has them. None with too few samples or a singular regression."""
+    the caller has them. ``horizontal``: samples from level turns (a horizontal-plane
+    calibration): the z direction is nearly constant there, as collinear with the
+    constant as can be, so only the x and y shift are regressed (z reported 0) and
+    ``coverage`` is the fraction of the 12 azimuth sectors the directions fall in.
+    None with too few samples or a singular regression."""
     n = raw.shape[0]
     if n < MIN_SAMPLES:
         return None
@@ -69,31 +78,52 @@ def offset_shift(raw: np.ndarray, offset: np.ndarray, w_unit: np.ndarray,
     m = np.sqrt(np.einsum("ij,ij->i", c, c))
     if not np.all(m > 0):
         return None
-    x = np.empty((n, 4))
-    np.divide(c, m[:, None], out=x[:, :3])
-    x[:, 3] = 1.0
+    k = 2 if horizontal else 3
+    x = np.empty((n, k + 1))
+    np.divide(c[:, :k], m[:, None], out=x[:, :k])
+    x[:, k] = 1.0
     r = m - 1.0
     try:
         xtx_inv = np.linalg.inv(x.T @ x)
     except np.linalg.LinAlgError:
         return None
     beta = xtx_inv @ (x.T @ r)
-    cov_unit = xtx_inv[:3, :3]
+    cov_unit = xtx_inv[:k, :k]
     res = r - x @ beta
     s2 = float(res @ res) / max(raw.shape[0] - 4, 1)
     # sample noise from successive samples (a smooth misfit hardly changes between
     # them); what the regression leaves beyond it is model misfit
     noise = MEDIAN_ABS_TO_SIGMA * float(np.median(np.abs(np.diff(res)))) / math.sqrt(2.0)
     misfit = math.sqrt(max(s2 - noise * noise, 0.0))
-    shift = beta[:3]
+    shift = beta[:k]
     try:
         chi2 = float(shift @ np.linalg.solve(s2 * cov_unit, shift)) if s2 > 0 else math.inf
     except np.linalg.LinAlgError:
         return None
+    if horizontal:
+        sectors = np.floor((np.arctan2(c[:, 1], c[:, 0]) + math.pi) / (2 * math.pi)
+                           * AZIMUTH_SECTORS).astype(int) % AZIMUTH_SECTORS
+        covered = np.count_nonzero(np.bincount(sectors, minlength=AZIMUTH_SECTORS))
+        return OffsetShift(np.array([shift[0], shift[1], 0.0]), math.sqrt(max(chi2, 0.0)), n,
+                           covered / AZIMUTH_SECTORS, misfit)
     if cells is None:
         cells = cell_index(c, COARSE_BANDS, COARSE_SECTORS)
     covered = int(np.count_nonzero(np.bincount(cells, minlength=N_COARSE)))
     return OffsetShift(shift, math.sqrt(max(chi2, 0.0)), n, covered / N_COARSE, misfit)
+
+
+def level_turns(raw: np.ndarray, offset: np.ndarray, w_unit: np.ndarray,
+                max_spread: float) -> bool:
+    """The samples' corrected directions keep their body-z component within
+    ``max_spread`` (standard deviation, unit field): level turns, whose horizontal
+    offset shift :func:`offset_shift` can tell with ``horizontal=True``."""
+    if raw.shape[0] < MIN_SAMPLES:
+        return False
+    c = (raw - offset) @ w_unit.T
+    m = np.linalg.norm(c, axis=1)
+    if not np.all(m > 0):
+        return False
+    return float(np.std(c[:, 2] / m)) <= max_spread
 
 
 def is_drift(shift: OffsetShift | None, min_offset: float, min_sigmas: float,
@@ -161,5 +191,5 @@ def next_mode(prev: DriftStep, drift: bool, pos: int, *, confirmations: int, spa
     return DriftStep(prev.mode, 0, prev.quiet_since, prev.last_hit)
 
 
-__all__ = ["DriftMode", "DriftStep", "OffsetShift", "agrees", "is_drift", "next_mode",
-           "offset_shift"]
+__all__ = ["DriftMode", "DriftStep", "OffsetShift", "agrees", "is_drift", "level_turns",
+           "next_mode", "offset_shift"]

@@ -1,6 +1,7 @@
 """The drift tracker: when to check for offset drift, and the memory it switches to.
 
-At the evaluations under a full-ellipsoid calibration in force, the tracker
+At the evaluations under a full-ellipsoid calibration in force (or a
+horizontal-plane one, whose horizontal offset it regresses), the tracker
 measures the offset shift of the recent samples against it
 (:func:`online.drift.offset_shift`) and steps the drift state machine
 (:func:`online.drift.next_mode`). A switch to TRACKING makes the information
@@ -12,6 +13,7 @@ full check on long static runs.
 
 from __future__ import annotations
 
+import copy
 from dataclasses import replace
 
 import numpy as np
@@ -21,6 +23,10 @@ from .config import EstimatorConfig
 from .coverage import COARSE_BANDS, COARSE_SECTORS, N_COARSE, cell_index
 from .information import InformationState
 from .types import Calibration, FitModel
+
+#: What the tracker keeps of the time before a drift: the calibration in force, the
+#: coarse cells it was fitted on, and a copy of the information then (a few kB).
+Before = tuple[Calibration, np.ndarray | None, InformationState]
 
 
 def drift_memory(config: EstimatorConfig) -> float | None:
@@ -42,14 +48,24 @@ class DriftTracker:
         self.last_shift: drift.OffsetShift | None = None
         self.n_switches = 0
         self.checked_at = -(1 << 62)  # sample position of the latest check
+        #: the calibration in force (and its gate cells) when drift tracking last
+        #: began: the one to return to if the bias goes away
+        self.before: Before | None = None
+        self.gate_cells: np.ndarray | None = None
+        self._first_hit: Before | None = None
 
     @property
     def mode(self) -> drift.DriftMode:
         return self.step.mode
 
     def reset(self, pos: int) -> None:
-        """The fit restarts at ``pos``: back to STATIC, no confirmation pending."""
+        """The fit restarts at ``pos``: back to STATIC, no confirmation pending (the
+        calibration before the latest drift is kept, to return to)."""
         self.step = drift.DriftStep(drift.DriftMode.STATIC, 0, pos)
+
+    def forget_before(self) -> None:
+        """The calibration before the drift is back in force (or no longer wanted)."""
+        self.before = None
 
     def check(self, gap: int, cal: Calibration | None, gating: bool, info: InformationState,
               recent: np.ndarray, gate_cells: np.ndarray | None, pos: int,
@@ -62,16 +78,19 @@ class DriftTracker:
         prior is re-anchored on a switch to tracking)."""
         cfg = self.config
         memory = self.memory
+        self.gate_cells = gate_cells
         if (memory is None or cal is None or not gating
-                or cal.model is not FitModel.ELLIPSOID):
+                or cal.model not in (FitModel.ELLIPSOID, FitModel.PLANE)):
             self.step = replace(self.step, hits=0, last_hit=None)
             return ""
         if pos - self.checked_at < max(gap, cfg.recent_samples):
             return ""  # never the same recent samples twice
         self.checked_at = pos
         info.decay_to(pos)
+        level = cal.model is FitModel.PLANE
         quiet = self.step.mode is drift.DriftMode.STATIC and self.step.hits == 0
-        moved = self._moved_since_snapshot(info, cal, pos) if quiet else None
+        # the pre-test's offset-only fit needs the z offset observed: not on level turns
+        moved = self._moved_since_snapshot(info, cal, pos) if quiet and not level else None
         info.take_snapshot(pos)
         if quiet and moved is not None and moved <= cfg.drift_min_offset:
             # pre-test: the samples since the latest check, fitted with the shape of
@@ -85,14 +104,27 @@ class DriftTracker:
             # and the recent samples disagree with it without any drift
             fitted = gate_cells[cells]
             recent, cells = recent[fitted], cells[fitted]
+        w_unit = cal.matrix / cal.field_strength
         covered = np.count_nonzero(np.bincount(cells, minlength=N_COARSE)) / N_COARSE
-        if covered < cfg.drift_min_coverage:
-            shift = None  # too few directions to tell drift (level driving): no regression
+        if not level and covered < cfg.drift_min_coverage:
+            level = drift.level_turns(recent, cal.offset, w_unit, cfg.drift_max_level_spread)
+        if level:
+            # level turns: the horizontal offset shift, over the azimuths turned through
+            # (a slow bias walking during level driving bent the plane fit silently)
+            min_coverage = cfg.drift_min_azimuth_coverage
+            shift = drift.offset_shift(recent, cal.offset, w_unit, horizontal=True)
+        elif covered < cfg.drift_min_coverage:
+            min_coverage, shift = cfg.drift_min_coverage, None  # too few directions to tell
         else:
-            shift = drift.offset_shift(recent, cal.offset, cal.matrix / cal.field_strength, cells)
+            min_coverage = cfg.drift_min_coverage
+            shift = drift.offset_shift(recent, cal.offset, w_unit, cells)
         self.last_shift = shift
         seen = drift.is_drift(shift, cfg.drift_min_offset, cfg.drift_sigmas,
-                              cfg.drift_min_coverage, cfg.drift_misfit_factor)
+                              min_coverage, cfg.drift_misfit_factor)
+        if seen and self.step.mode is drift.DriftMode.STATIC and self.step.hits == 0:
+            # the first check that saw the drift: the calibration in force then is
+            # the one from before it (by the switch the fit has followed it a while)
+            self._first_hit = (cal, gate_cells, copy.deepcopy(info))
         step = drift.next_mode(
             self.step, seen, pos, confirmations=cfg.drift_confirmations,
             spacing=cfg.recent_samples,
@@ -102,16 +134,22 @@ class DriftTracker:
         switch = step.mode is not self.step.mode
         self.step = step
         if switch:
-            self._switch(step.mode, info, cal, pos, coverage)
+            self._switch(step.mode, info, cal, pos, coverage, level=level)
         return step.reason
 
     def _switch(self, mode: drift.DriftMode, info: InformationState, cal: Calibration,
-                pos: int, coverage: float) -> None:
-        """Switch the forgetting between the configured one and the drift memory."""
+                pos: int, coverage: float, *, level: bool = False) -> None:
+        """Switch the forgetting between the configured one and the drift memory.
+
+        On level turns (``level``) no prior is anchored: a prior on the whole
+        ellipsoid would let the full model be fitted to a ring (the prior standing
+        in for the directions never seen) and carry the walked z offset along."""
         self.n_switches += 1
         if mode is drift.DriftMode.TRACKING:
+            self.before = self._first_hit or (cal, self.gate_cells, copy.deepcopy(info))
+            self._first_hit = None
             info.forget_with_memory(self.memory, pos)
-            if self.config.prior_weight_samples > 0:
+            if self.config.prior_weight_samples > 0 and not level:
                 info.anchor_prior(cal.ellipsoid, coverage, pos)
         else:
             info.forget_as_configured(cal.ellipsoid, pos)
@@ -138,4 +176,4 @@ class DriftTracker:
         return float(np.linalg.norm(w @ (e_win.center - cal.ellipsoid.center)))
 
 
-__all__ = ["DriftTracker", "drift_memory"]
+__all__ = ["Before", "DriftTracker", "drift_memory"]

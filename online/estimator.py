@@ -122,6 +122,7 @@ class OnlineCalibrator:
         self.n_acceptances = 0
         self.n_changes = 0
         self.n_reseeds = 0
+        self.n_drift_returns = 0
         # state
         self.state = EstimatorState.COLLECTING
         self.reason = Reason.TOO_FEW_SAMPLES
@@ -233,8 +234,24 @@ class OnlineCalibrator:
             # the disturbance window, but never near the information matrix
             self.n_out_of_range += n_absurd
             flags = flags | absurd
-        self._intake.add(raw, acc, flags)
+        cal = self.calibration
+        if cal is None or not gate.gating:
+            spike_gate = self.config.spike_gate_rel * info.scale
+        elif cal.model is not FitModel.ELLIPSOID:
+            spike_gate = self.config.spike_gate_rel * cal.ellipsoid.mean_radius
+        else:
+            spike_gate = 0.0  # a full model's magnitude gate (a few noise sigmas) is tighter
+        self._intake.add(raw, acc, flags, spike_gate)
         self._use_ready(final=False)
+
+    def _regate_pending(self) -> None:
+        """Gate the samples still in the disturbance window against the gate now in
+        force (a calibration accepted, or a cold-start gate set): every sample
+        decided from now on passes the same gate, whenever it arrived."""
+        it = self._intake
+        if it.raw.shape[0] and self._info.x0 is not None:
+            with np.errstate(over="ignore", invalid="ignore"):
+                it.regate(self._gate.outliers(it.raw, it.acc, self.calibration))
 
     def _use_ready(self, *, final: bool) -> None:
         """Fold the samples whose disturbance window is complete and that it let through."""
@@ -268,6 +285,10 @@ class OnlineCalibrator:
         if self._gate.cold_ref is not None and bad:
             self._gate.drop_cold_ref()
             self._intake.forget_bad_fraction()
+        back = self._return_before()
+        if back is not None:
+            self._last_decision = back
+            return back
         grew = self._n_fit - self._n_fit_at_fit >= cfg.evaluate_growth * n_eff
         # drift checks go with the candidate fits (evaluate_growth), and at least
         # every drift_check_every samples: cheap on long static runs
@@ -287,6 +308,34 @@ class OnlineCalibrator:
             self.message = f"{self.message}; {drift_note}"
         self._last_decision = decision
         return decision
+
+    def _return_before(self) -> Decision | None:
+        """While the fit restarts after a field change (gating suspended), the
+        calibration in force before the latest tracked drift goes back into force
+        when it fits the samples since the restart (:func:`decision.returned`): a
+        bias that walked in and went away leaves no fresh fit from one ring behind.
+        The samples used since then are left out of the information restored: they
+        saw the bias."""
+        before = self._drift.before
+        if (before is None or self._gate.gating or self.calibration is None
+                or self._recent.n < self.config.evaluate_every // 2):
+            return None
+        recent = self._recent.samples()
+        d = decisions.returned(self.config, before[0], recent_error(before[0], recent),
+                               recent_error(self.calibration, recent))
+        if d is None:
+            return None
+        # the information of then comes back with it (decayed by the time since, if
+        # the fit forgets): the fresh fit of the restart saw one ring at most
+        self._info = before[2]
+        self._info.snapshot = None
+        self._n_fit = max(self._n_fit, int(self._info.weight))
+        self._n_fit_at_fit = self._n_fit
+        self._apply(d)
+        self._gate.enforce(before[0], before[1])  # the cells it was fitted on
+        self._drift.forget_before()
+        self.n_drift_returns += 1
+        return d
 
     def _judge(self, *, final: bool) -> Decision:
         """Fit the best candidate, compare it with the calibration in force on the
@@ -346,6 +395,7 @@ class OnlineCalibrator:
             self.model = d.model
             self.n_acceptances += 1
             self._gate.enforce(d.candidate, info.covered_cells(d.candidate.offset))
+            self._regate_pending()
             if first:
                 self._purge_recent_outliers()
             if (
@@ -368,7 +418,8 @@ class OnlineCalibrator:
         can replace the one that had them (see :meth:`Gate.purge_flags`)."""
         ring = self._recent
         pos = ring.pos[: ring.n]
-        flags = self._gate.purge_flags(ring.samples(), self.calibration) & (pos >= 0)
+        flags = self._gate.purge_flags(ring.samples(), self.calibration,
+                                       ring.acc[: ring.n]) & (pos >= 0)
         if not np.any(flags):
             return 0
         self._next_eval = min(self._next_eval, self.n_arrived + self.config.evaluate_every)
@@ -400,6 +451,7 @@ class OnlineCalibrator:
         self._recent.clear()
         self._recent.remember(inl)
         self._gate.cold_start(e)
+        self._regate_pending()
         self.n_reseeds += 1
         return True
 
@@ -437,13 +489,14 @@ class OnlineCalibrator:
             bad_accel=self.n_bad_accel, dynamic_accel=self.n_dynamic_accel,
             purged=self.n_purged, evaluations=self.n_evaluations,
             acceptances=self.n_acceptances, changes=self.n_changes, reseeds=self.n_reseeds,
-            drift_switches=self._drift.n_switches,
+            drift_switches=self._drift.n_switches, drift_returns=self.n_drift_returns,
         )
 
     @property
     def status(self) -> EstimatorStatus:
         """A snapshot of counters and state."""
         c = self.counters
+        shift = self._drift.last_shift
         return EstimatorStatus(
             state=self.state, reason=self.reason, message=self.message,
             samples_received=c.received, samples_used=c.used, outliers=c.outliers,
@@ -451,6 +504,8 @@ class OnlineCalibrator:
             pending=c.pending, evaluations=c.evaluations, acceptances=c.acceptances,
             changes=c.changes, coverage=self.last_coverage, model=self.model,
             drift_mode=self.drift_mode, counters=c,
+            drift_shift_rel=None if shift is None else shift.magnitude,
+            drift_shift_sigmas=None if shift is None else shift.sigmas,
         )
 
     @property

@@ -27,6 +27,58 @@ def quasi_static(acc: np.ndarray, tolerance: float) -> np.ndarray:
         return np.isfinite(n) & (np.abs(n - STANDARD_GRAVITY) <= tolerance)
 
 
+def spikes(context: np.ndarray, first: int, count: int, half: int, gate: float,
+           spread_factor: float) -> np.ndarray:
+    """True where one of ``context[first : first + count]`` is an isolated spike.
+
+    ``context`` (M, 3) are consecutive raw samples; each tested sample needs
+    ``half`` neighbours on each side in it (fewer at the ends of ``context``
+    shorten its window). A sample is a spike when it is more than ``gate`` (raw
+    units) from both its neighbours and from the per-component median of the
+    ``2 half + 1`` samples centred on it, and that distance is more than
+    ``spread_factor`` times the window's own spread (the distance of its third
+    farthest sample from that median: a Hampel filter on the vector that lets a
+    double spike through), and at most one other sample of the window is beyond
+    ``gate`` from the median. Motion moves the
+    field smoothly, so along a monotonic stretch the centred median *is* the
+    sample: a fast turn (large steps between samples) is no spike, and a step (a
+    burst switching on) has one large difference, not two; attitudes that jump
+    at every sample (a shuffled recording) have a window spread as large as the
+    jumps. This needs no calibration, so it also holds spikes out before the
+    first one is accepted, when no magnitude gate exists and a 2 F spike leans
+    on the fit (and on the accelerometer moments) with the weight of hundreds
+    of samples.
+    """
+    out = np.zeros(count, dtype=bool)
+    m = context.shape[0]
+    if count <= 0 or m < 3 or half < 1:
+        return out
+    idx = first + np.arange(count)
+    x = context[idx]
+    g2 = gate * gate
+    dp = x - context[np.maximum(idx - 1, 0)]
+    dn = x - context[np.minimum(idx + 1, m - 1)]
+    far = ((np.einsum("ij,ij->i", dp, dp) > g2) & (np.einsum("ij,ij->i", dn, dn) > g2)
+           & (idx > 0) & (idx < m - 1))
+    cand = np.nonzero(far)[0]
+    if cand.size == 0:
+        return out
+    # windows of the candidates (clipped at the ends of the context)
+    win = np.clip(idx[cand][:, None] + np.arange(-half, half + 1), 0, m - 1)
+    w = context[win]  # (C, 2 half + 1, 3)
+    med = np.median(w, axis=1)
+    dist = np.linalg.norm(w - med[:, None, :], axis=2)
+    dev = np.linalg.norm(x[cand] - med, axis=1)
+    # isolated: besides the sample, at most one other of the window (a double spike)
+    # is beyond the gate, and the sample is spread_factor times farther out than the
+    # rest of the window but that one; a sensor flipping between two attitudes, or
+    # attitudes jumping at every sample, are no spikes
+    others = np.count_nonzero(dist > gate, axis=1) - 1
+    spread = np.sort(dist, axis=1)[:, -3]  # the third farthest: the centre and one other out
+    out[cand] = (dev > gate) & (dev > spread_factor * spread) & (others <= 1)
+    return out
+
+
 def off_shell(raw: np.ndarray, offset: np.ndarray, w_unit: np.ndarray, gate: float) -> np.ndarray:
     """True where | |w_unit (raw - offset)| - 1 | > gate (compared squared, no sqrt)."""
     c = (raw - offset) @ w_unit.T
@@ -91,19 +143,46 @@ class Gate:
     # ------------------------------------------------------------ outliers
     def outliers(self, raw: np.ndarray, acc: np.ndarray, cal: Calibration | None) -> np.ndarray:
         """True where a sample is an outlier against ``cal`` (magnitude or dip)."""
-        flags = self._magnitude(raw, cal)
+        if cal is not None and self.gating and cal.model is FitModel.PLANE:
+            # the plane model holds near the level attitudes it was fitted on: there
+            # the full model's gates; elsewhere (tilted, or no accelerometer) the
+            # wide gate of a restricted model
+            level = self._level(acc)
+            flags = self._magnitude(raw, cal, tight=False)
+            if np.any(level):
+                flags[level] = self._magnitude(raw[level], cal, tight=True)
+                if self.dip_deg is not None:
+                    flags[level] |= self._dip_gate(raw[level], acc[level], cal)
+            return flags
+        flags = self._magnitude(raw, cal, tight=cal is not None
+                                and cal.model is FitModel.ELLIPSOID)
         if (cal is not None and self.gating and self.dip_deg is not None
                 and cal.model is FitModel.ELLIPSOID):
-            dip = self._dip(raw, acc, cal, self.config.dip_gate_deg)
-            if self.cells is not None and np.any(dip):
-                # where the calibration was not fitted it is an extrapolation: a
-                # sample there is news unless it is far off (the looser gate)
-                cells = cell_index(raw - cal.offset, COARSE_BANDS, COARSE_SECTORS)
-                loose = self._dip(
-                    raw, acc, cal, self.config.dip_gate_deg * self.config.uncovered_gate_factor)
-                dip = np.where(self.cells[cells], dip, loose)
-            flags |= dip
+            flags |= self._dip_gate(raw, acc, cal)
         return flags
+
+    def _level(self, acc: np.ndarray) -> np.ndarray:
+        """True where a quasi-static accelerometer shows a tilt within
+        ``plane_gate_max_tilt_deg`` (no reading: False)."""
+        static = quasi_static(acc, self.config.static_accel_tolerance)
+        out = np.zeros(acc.shape[0], dtype=bool)
+        if np.any(static):
+            a = acc[static]
+            cos_tilt = -a[:, 2] / np.linalg.norm(a, axis=1)  # FRD: gravity reads -z at rest
+            out[static] = cos_tilt >= np.cos(np.radians(self.config.plane_gate_max_tilt_deg))
+        return out
+
+    def _dip_gate(self, raw: np.ndarray, acc: np.ndarray, cal: Calibration) -> np.ndarray:
+        """The dip gate, looser in the cells the calibration was not fitted on."""
+        dip = self._dip(raw, acc, cal, self.config.dip_gate_deg)
+        if self.cells is not None and np.any(dip):
+            # where the calibration was not fitted it is an extrapolation: a
+            # sample there is news unless it is far off (the looser gate)
+            cells = cell_index(raw - cal.offset, COARSE_BANDS, COARSE_SECTORS)
+            loose = self._dip(
+                raw, acc, cal, self.config.dip_gate_deg * self.config.uncovered_gate_factor)
+            dip = np.where(self.cells[cells], dip, loose)
+        return dip
 
     def _dip(self, raw: np.ndarray, acc: np.ndarray, cal: Calibration,
              gate_deg: float) -> np.ndarray:
@@ -123,14 +202,16 @@ class Gate:
         out[static] = ~(np.abs(dip - self.dip_deg) <= gate_deg)
         return out
 
-    def _magnitude(self, raw: np.ndarray, cal: Calibration | None) -> np.ndarray:
+    def _magnitude(self, raw: np.ndarray, cal: Calibration | None, *,
+                   tight: bool) -> np.ndarray:
+        """Magnitude gate: ``tight`` at a multiple of the fit error (a full model's
+        residual is the noise, and so is a tilt-aided plane's near level), else the
+        wide ``outlier_gate`` of a restricted model, whose residual is systematic.
+        A 0.3 F burst across a 60 deg field changes |B| by 4 % and the dip by 4 deg,
+        and the heading by 31 deg: the wide gate let it into a plane fit."""
         cfg = self.config
         if cal is not None and self.gating:
-            gate = cfg.outlier_gate
-            if cal.model is FitModel.ELLIPSOID:
-                # a full model's residual is the noise: gate at a multiple of it (a
-                # restricted model's residual is systematic, so it gets the wide gate)
-                gate = self.noise_gate(cal.quality.fit_error)
+            gate = self.noise_gate(cal.quality.fit_error) if tight else cfg.outlier_gate
             w_unit = cal.matrix / cal.field_strength
             flags = off_shell(raw, cal.offset, w_unit, gate)
             if self.cells is not None and np.any(flags):
@@ -143,11 +224,15 @@ class Gate:
             return off_shell(raw, *self.cold_ref, cfg.cold_outlier_gate)
         return np.zeros(raw.shape[0], dtype=bool)
 
-    def purge_flags(self, raw: np.ndarray, cal: Calibration | None) -> np.ndarray:
+    def purge_flags(self, raw: np.ndarray, cal: Calibration | None,
+                    acc: np.ndarray | None = None) -> np.ndarray:
         """Outliers among samples the calibration in force was fitted on: the gate is
         ``outlier_sigmas`` times a robust residual scale (median absolute residual),
         without the looser gate of uncovered cells (the calibration is no
-        extrapolation for them, and its fit error is inflated by the spikes)."""
+        extrapolation for them, and its fit error is inflated by the spikes). With
+        ``acc`` (N, 3) and a dip in force, the dip gate too (full model, or a plane
+        near level): a burst that came before anything could gate it keeps the
+        magnitude within a few % but turns the dip."""
         cfg = self.config
         if cal is None or raw.shape[0] == 0:
             return np.zeros(raw.shape[0], dtype=bool)
@@ -156,7 +241,15 @@ class Gate:
         gate = cfg.outlier_gate
         if cal.model is FitModel.ELLIPSOID:
             gate = self.noise_gate(drift.MEDIAN_ABS_TO_SIGMA * float(np.median(res)))
-        return res > gate
+        flags = res > gate
+        if acc is not None and self.dip_deg is not None:
+            if cal.model is FitModel.ELLIPSOID:
+                flags |= self._dip(raw, acc, cal, cfg.dip_gate_deg)
+            elif cal.model is FitModel.PLANE:
+                level = self._level(acc)
+                if np.any(level):
+                    flags[level] |= self._dip(raw[level], acc[level], cal, cfg.dip_gate_deg)
+        return flags
 
     def noise_gate(self, sigma: float) -> float:
         """Outlier gate (relative |field| residual) of a full ellipsoid model whose
@@ -184,4 +277,4 @@ class Gate:
         return good, n_bad, n_dynamic
 
 
-__all__ = ["Gate", "off_shell", "quasi_static"]
+__all__ = ["Gate", "off_shell", "quasi_static", "spikes"]

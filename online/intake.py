@@ -19,6 +19,7 @@ import math
 import numpy as np
 
 from .config import EstimatorConfig
+from .gate import spikes
 
 
 class RecentRing:
@@ -84,6 +85,12 @@ class Intake:
         self.n_decided = 0
         self.n_outliers = 0
         self.n_disturbed = 0
+        self.n_spikes = 0
+        # spike test (online.gate.spikes): the latest decided samples (its left
+        # neighbours), how many pending samples were tested, the gate (raw units)
+        self.before = np.zeros((0, 3))
+        self.n_spike_tested = 0
+        self.spike_gate = 0.0
 
     def count_purged(self, k: int) -> None:
         """``k`` used samples were taken back out as outliers after all."""
@@ -93,14 +100,46 @@ class Intake:
         """Start the running bad fraction afresh (after a restart or a dropped gate)."""
         self.bad_fraction = 0.0
 
-    def add(self, raw: np.ndarray, acc: np.ndarray, flags: np.ndarray) -> None:
-        """Gated samples (N, 3) with their outlier flags join the window."""
+    def add(self, raw: np.ndarray, acc: np.ndarray, flags: np.ndarray,
+            spike_gate: float = 0.0) -> None:
+        """Gated samples (N, 3) with their outlier flags join the window.
+
+        ``spike_gate`` (raw units, 0: off) is the spike test's distance
+        (``spike_gate_rel`` of the field radius): the pending samples whose
+        ``spike_half_window`` right neighbours have arrived are tested, and a
+        spike is flagged an outlier like any gated sample."""
         if self.raw.shape[0] == 0:
             self.raw, self.acc, self.flag = raw, acc, flags
         else:
             self.raw = np.concatenate([self.raw, raw])
             self.acc = np.concatenate([self.acc, acc])
             self.flag = np.concatenate([self.flag, flags])
+        self.spike_gate = spike_gate
+        self._test_spikes(self.flag.shape[0] - self.config.spike_half_window)
+
+    def regate(self, flags: np.ndarray) -> None:
+        """A new gate came into force: the pending samples it flags (``flags``, one
+        per pending sample) are outliers too. They were gated at arrival against
+        what was known then (before a first calibration: nothing), and a single
+        2 F spike among 500 samples is a 6 % RMS fit error."""
+        if flags.shape[0] and np.any(flags):
+            self.flag = self.flag | flags
+
+    def _test_spikes(self, upto: int) -> None:
+        """Spike-test the pending samples not yet tested, up to index ``upto``."""
+        start = self.n_spike_tested
+        if upto <= start:
+            return
+        if self.spike_gate > 0 and self.config.spike_half_window > 0:
+            nb = self.before.shape[0]
+            context = np.concatenate([self.before, self.raw]) if nb else self.raw
+            found = spikes(context, nb + start, upto - start, self.config.spike_half_window,
+                           self.spike_gate, self.config.spike_spread_factor)
+            if np.any(found):
+                self.flag = self.flag.copy()
+                self.flag[start:upto] |= found
+                self.n_spikes += int(np.count_nonzero(found))
+        self.n_spike_tested = upto
 
     def take_ready(self, *, final: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """Decide the samples whose window is complete (all of them when ``final``):
@@ -111,6 +150,9 @@ class Intake:
         n_ready = n_pend if final else max(n_pend - half, 0)
         if n_ready == 0:
             return None
+        # a sample is decided only once spike-tested (at the end of the stream, and
+        # with a disturbance window shorter than the spike window, on fewer neighbours)
+        self._test_spikes(n_ready)
         outlier = self.flag[:n_ready]
         keep_a = 1.0 - 1.0 / self.config.change_window
         if not (np.any(self.flag) or np.any(self.history)):
@@ -141,6 +183,10 @@ class Intake:
         self.history = np.concatenate([self.history, outlier])[-keep:] if keep else (
             np.zeros(0, dtype=bool)
         )
+        k = self.config.spike_half_window
+        if k > 0:
+            self.before = np.concatenate([self.before, self.raw[:n_ready]])[-k:]
+        self.n_spike_tested -= n_ready
         self.raw = self.raw[n_ready:]
         self.acc = self.acc[n_ready:]
         self.flag = self.flag[n_ready:]

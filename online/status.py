@@ -42,6 +42,8 @@ class EstimatorCounters:
     reseeds: int
     #: switches of the drift memory mode (to tracking and back)
     drift_switches: int
+    #: returns to the calibration in force before a tracked drift (the bias went away)
+    drift_returns: int = 0
 
     @property
     def received(self) -> int:
@@ -72,6 +74,11 @@ class EstimatorStatus:
     drift_mode: DriftMode
     #: every counter (the fields above repeat the most used ones)
     counters: EstimatorCounters
+    #: offset shift of the recent samples from the calibration in force at the latest
+    #: full drift check (fraction of F; None: none measured) ...
+    drift_shift_rel: float | None = None
+    #: ... and its significance (standard errors)
+    drift_shift_sigmas: float | None = None
 
 
 __all__ = ["EstimatorCounters", "EstimatorStatus"]

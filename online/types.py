@@ -75,6 +75,9 @@ class Reason(enum.StrEnum):
     NOT_FINITE = "not finite"
     WARM_START = "warm start"
     FIELD_CHANGED = "field changed"
+    #: the calibration from before a tracked drift fits the recent samples again
+    #: (the bias went away): it is back in force
+    RETURNED = "returned to the calibration before the drift"
 
 
 @dataclass(frozen=True, slots=True)

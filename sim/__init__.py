@@ -49,6 +49,7 @@ __all__ = [
     "Recording",
     "add_burst",
     "add_offset_drift",
+    "add_offset_walk",
     "add_spikes",
     "concat",
     "earth_field",
@@ -719,6 +720,28 @@ def add_offset_drift(rec: Recording, drift_per_s: float | np.ndarray) -> Recordi
     """
     rate = np.broadcast_to(np.asarray(drift_per_s, dtype=float), (3,))
     drift = (rec.t_s - rec.t_s[0])[:, None] * rate
+    return _with_delta(rec, drift, drift=drift)
+
+
+def add_offset_walk(rec: Recording, start_s: float, duration_s: float,
+                    total_raw: np.ndarray, end_s: float | None = None) -> Recording:
+    """Add an offset that walks linearly from 0 (at ``start_s``) to ``total_raw`` (raw
+    units, (3,)) over ``duration_s``, stays there, and is removed at ``end_s`` (None:
+    never). A slow, plausible-looking bias (a heater switching on, a poisoning
+    peer); ``offset_drift`` records it, ``disturbed`` is not changed.
+
+    Returns
+    -------
+    Recording
+        A new recording.
+    """
+    if not duration_s > 0:
+        raise ValueError("duration_s must be positive")
+    total = np.asarray(total_raw, dtype=float).reshape(3)
+    frac = np.clip((rec.t_s - start_s) / duration_s, 0.0, 1.0)
+    if end_s is not None:
+        frac = np.where(rec.t_s >= end_s, 0.0, frac)
+    drift = frac[:, None] * total
     return _with_delta(rec, drift, drift=drift)
 
 
