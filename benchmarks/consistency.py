@@ -117,6 +117,19 @@ def _bursts(rec: sim.Recording, rng: np.random.Generator) -> sim.Recording:
     return sim.add_spikes(rec, rng, 0.01, 2.0)
 
 
+def _walk(rng: np.random.Generator, n: int) -> sim.Recording:
+    """Issue 16 #10: level driving (a turn per 20 s); an offset walks to 10 % of F in a
+    random horizontal direction from 20 % to 70 % of the drive and is removed there
+    (at full length: 2 min clean, a 5 min walk, 3 min after)."""
+    dur = (n - 1) / RATE_HZ
+    dist = sim.Distortion.random(rng, F_UT)
+    rec = sim.level_drive(n, rng, turns=dur / 20.0, max_tilt_deg=5.0, noise_rel=NOISE_REL,
+                          distortion=dist)
+    az = rng.uniform(0.0, 2 * math.pi)
+    total = 0.1 * F_UT * dist.raw_scale * np.array([math.cos(az), math.sin(az), 0.0])
+    return sim.add_offset_walk(rec, 0.2 * dur, 0.5 * dur, total, end_s=0.7 * dur)
+
+
 def _level(rng: np.random.Generator, n: int) -> sim.Recording:
     return sim.level_drive(n, rng, turns=5, max_tilt_deg=5.0, noise_rel=NOISE_REL,
                            distortion=sim.Distortion.random(rng, F_UT))
@@ -155,6 +168,9 @@ SCENARIOS = (
     Scenario("paper", "paper's distortion, tumble (accel)", 3000, True, False,
              lambda r, n: sim.tumble(n, r, distortion=sim.Distortion.paper(F_UT),
                                      noise_rel=NOISE_REL)),
+    # last: a new row must not move the seeds (SCENARIOS.index) of the others
+    Scenario("walk", "offset walk to 10 % F over 5 min then removed, level drive (accel)",
+             30000, True, False, _walk),
 )
 
 

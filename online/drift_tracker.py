@@ -63,9 +63,15 @@ class DriftTracker:
         calibration before the latest drift is kept, to return to)."""
         self.step = drift.DriftStep(drift.DriftMode.STATIC, 0, pos)
 
-    def forget_before(self) -> None:
-        """The calibration before the drift is back in force (or no longer wanted)."""
+    def returned(self, pos: int) -> None:
+        """The calibration before the drift is back in force at ``pos``, with its
+        information (the configured memory): tracking ends (a switch, if it was on)."""
+        if self.step.mode is drift.DriftMode.TRACKING:
+            self.n_switches += 1
+        self.step = drift.DriftStep(drift.DriftMode.STATIC, 0, pos)
         self.before = None
+        self._first_hit = None
+        self.last_shift = None
 
     def check(self, gap: int, cal: Calibration | None, gating: bool, info: InformationState,
               recent: np.ndarray, gate_cells: np.ndarray | None, pos: int,

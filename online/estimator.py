@@ -100,6 +100,9 @@ class OnlineCalibrator:
         self._gate = Gate(cfg)
         self._intake = Intake(cfg)
         self._recent = RecentRing(cfg.recent_samples)
+        # the latest in-range arrivals, used or not: what a return to the calibration
+        # from before a drift is judged on (online.drift_tracker keeps that one)
+        self._arrivals = RecentRing(cfg.recent_samples)
         self._fitter = CandidateFitter(cfg, field_strength, self.units, convention)
         self._drift = DriftTracker(cfg)
         # per-sample path: samples waiting to be handled as a block
@@ -226,6 +229,8 @@ class OnlineCalibrator:
         if info.x0 is not None:
             absurd = gate.far_from(raw, info.x0, info.scale, absurd)
         n_absurd = int(np.count_nonzero(absurd))
+        if self._drift.before is not None:
+            self._arrivals.remember(raw[~absurd] if n_absurd else raw)
         with np.errstate(over="ignore", invalid="ignore"):
             flags = (gate.outliers(raw, acc, self.calibration) if info.x0 is not None
                      else absurd.copy())
@@ -310,30 +315,33 @@ class OnlineCalibrator:
         return decision
 
     def _return_before(self) -> Decision | None:
-        """While the fit restarts after a field change (gating suspended), the
-        calibration in force before the latest tracked drift goes back into force
-        when it fits the samples since the restart (:func:`decision.returned`): a
-        bias that walked in and went away leaves no fresh fit from one ring behind.
-        The samples used since then are left out of the information restored: they
-        saw the bias."""
+        """The calibration in force before the latest tracked drift goes back into
+        force when it fits the latest arrivals (gated or not: the calibration in
+        force gates out what would show the bias gone) clearly better than the one
+        in force (:func:`decision.returned`): a bias that walked in and went away.
+        Its information comes back with it; the samples used since it was kept are
+        left out (they saw the bias)."""
         before = self._drift.before
-        if (before is None or self._gate.gating or self.calibration is None
-                or self._recent.n < self.config.evaluate_every // 2):
+        if (before is None or self.calibration is None
+                or self._arrivals.n < self.config.evaluate_every // 2):
             return None
-        recent = self._recent.samples()
-        d = decisions.returned(self.config, before[0], recent_error(before[0], recent),
-                               recent_error(self.calibration, recent))
+        latest = self._arrivals.samples()
+        d = decisions.returned(self.config, before[0], recent_error(before[0], latest),
+                               recent_error(self.calibration, latest))
         if d is None:
             return None
-        # the information of then comes back with it (decayed by the time since, if
-        # the fit forgets): the fresh fit of the restart saw one ring at most
+        # the information of then (decayed by the time since, if the fit forgets):
+        # what the drift memory or a restart's fresh fit holds saw a ring at most
         self._info = before[2]
         self._info.snapshot = None
         self._n_fit = max(self._n_fit, int(self._info.weight))
         self._n_fit_at_fit = self._n_fit
+        self._recent.clear()
+        self._recent.remember(latest)
+        self._intake.forget_bad_fraction()
         self._apply(d)
         self._gate.enforce(before[0], before[1])  # the cells it was fitted on
-        self._drift.forget_before()
+        self._drift.returned(self._intake.n_decided)
         self.n_drift_returns += 1
         return d
 

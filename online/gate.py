@@ -31,9 +31,8 @@ def spikes(context: np.ndarray, first: int, count: int, half: int, gate: float,
            spread_factor: float) -> np.ndarray:
     """True where one of ``context[first : first + count]`` is an isolated spike.
 
-    ``context`` (M, 3) are consecutive raw samples; each tested sample needs
-    ``half`` neighbours on each side in it (fewer at the ends of ``context``
-    shorten its window). A sample is a spike when it is more than ``gate`` (raw
+    ``context`` (M, 3) are consecutive raw samples; a sample is tested only with
+    ``half`` neighbours on each side in it. A sample is a spike when it is more than ``gate`` (raw
     units) from both its neighbours and from the per-component median of the
     ``2 half + 1`` samples centred on it, and that distance is more than
     ``spread_factor`` times the window's own spread (the distance of its third
@@ -58,8 +57,10 @@ def spikes(context: np.ndarray, first: int, count: int, half: int, gate: float,
     g2 = gate * gate
     dp = x - context[np.maximum(idx - 1, 0)]
     dn = x - context[np.minimum(idx + 1, m - 1)]
+    # only samples with the whole window (the first and last ``half`` of a stream are
+    # not tested: a clipped window cannot tell an isolated sample)
     far = ((np.einsum("ij,ij->i", dp, dp) > g2) & (np.einsum("ij,ij->i", dn, dn) > g2)
-           & (idx > 0) & (idx < m - 1))
+           & (idx >= half) & (idx < m - half))
     cand = np.nonzero(far)[0]
     if cand.size == 0:
         return out
