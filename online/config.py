@@ -138,6 +138,18 @@ class EstimatorConfig:
         "seeds: 1.21 x the Cramer-Rao bound without, 1.04 x with). The noise variance is "
         "estimated from the fit's own residual this many times (rounds, each on the "
         "corrected fit; a second round changed no benchmark row); 0 disables it.")
+    ledger_segments: int = _setting(64, "information", _INT0,
+        "The information keeps the part each of the latest this many segments of arrivals "
+        "holds (a 10x10 and a 13x13 matrix each), so a segment found disturbed later "
+        "(ledger_residual_factor) is taken back out exactly; 0 disables it ...")
+    ledger_segment_samples: int = _setting(250, "information", _INT1,
+        "... segments of this many arrivals (5 s at 50 Hz: a burst's length) ...")
+    ledger_residual_factor: float = _setting(9.0, "information", _POS,
+        "... and a segment is disturbed when, under a full-ellipsoid calibration in force, "
+        "its mean-square residual (of the quadric, or of the vertical field component "
+        "against the fitted dip) is more than this many times that of all the samples: a "
+        "burst that passed the gates (within them sample by sample, before any calibration, "
+        "or in directions not yet fitted) is a systematic residual a segment shows.")
     block_size: int = _setting(256, "information", _INT1,
         "Samples folded into the information matrix per block (a read always flushes).")
     renormalise_centre_shift: float = _setting(0.25, "information", _POS,

@@ -45,7 +45,7 @@ from dataclasses import replace
 import numpy as np
 
 from . import decision as decisions
-from . import drift
+from . import drift, ledger
 from .candidates import (
     CandidateFitter,
     coefficient_covariance,
@@ -62,6 +62,7 @@ from .status import EstimatorCounters, EstimatorStatus
 from .types import Calibration, Ellipsoid, EstimatorState, FitModel, Reason
 
 _CHUNK = 1 << 16  # vectorised path: samples per block (stays in cache)
+LEDGER_ROUNDS = 3  # rounds of the disturbed-segment check per evaluation
 
 
 class OnlineCalibrator:
@@ -126,6 +127,7 @@ class OnlineCalibrator:
         self.n_changes = 0
         self.n_reseeds = 0
         self.n_drift_returns = 0
+        self.n_segments_dropped = 0
         # state
         self.state = EstimatorState.COLLECTING
         self.reason = Reason.TOO_FEW_SAMPLES
@@ -295,6 +297,8 @@ class OnlineCalibrator:
             self._last_decision = back
             return back
         grew = self._n_fit - self._n_fit_at_fit >= cfg.evaluate_growth * n_eff
+        if self._drop_disturbed_segments():
+            grew = True  # the information lost a disturbed stretch: fit again now
         # drift checks go with the candidate fits (evaluate_growth), and at least
         # every drift_check_every samples: cheap on long static runs
         drift_note = self._drift.check(
@@ -313,6 +317,29 @@ class OnlineCalibrator:
             self.message = f"{self.message}; {drift_note}"
         self._last_decision = decision
         return decision
+
+    def _drop_disturbed_segments(self) -> int:
+        """Under a full-ellipsoid calibration in force, take the ledger segments whose
+        residual is systematic out of the information (see :func:`ledger.disturbed`):
+        a later clean stretch repairs what an undetected disturbance bent. Returns how
+        many were dropped."""
+        cal, info = self.calibration, self._info
+        if (cal is None or cal.model is not FitModel.ELLIPSOID or not self._gate.gating
+                or len(info.ledger) < 2):
+            return 0
+        info.decay_to(self._intake.n_decided)
+        dropped = 0
+        for _ in range(LEDGER_ROUNDS):
+            # each round against what is left: a burst spread over two segments is
+            # found in its larger part first, then in the rest
+            bad = ledger.disturbed(info, cal, self.config.ledger_residual_factor)
+            for k in bad:
+                info.drop_segment(k)
+            dropped += len(bad)
+            if not bad:
+                break
+        self.n_segments_dropped += dropped
+        return dropped
 
     def _return_before(self) -> Decision | None:
         """The calibration in force before the latest tracked drift goes back into
@@ -498,6 +525,7 @@ class OnlineCalibrator:
             purged=self.n_purged, evaluations=self.n_evaluations,
             acceptances=self.n_acceptances, changes=self.n_changes, reseeds=self.n_reseeds,
             drift_switches=self._drift.n_switches, drift_returns=self.n_drift_returns,
+            segments_dropped=self.n_segments_dropped,
         )
 
     @property

@@ -67,6 +67,11 @@ class InformationState:
         self.prior_coverage = 0.0  # data coverage of the fit the prior was anchored on
         self.ref_pos = 0
         self.snapshot: tuple[np.ndarray, int] | None = None
+        #: the ledger: the part of Z and of the moments each of the latest
+        #: ``ledger_segments`` segments of ``ledger_segment_samples`` arrivals holds
+        #: (decayed with the sums), so a segment a later check finds disturbed can
+        #: be taken back out exactly: segment index -> [z, moments]
+        self.ledger: dict[int, list[np.ndarray]] = {}
 
     # ------------------------------------------------------------ start
     def start(self, first: np.ndarray) -> None:
@@ -82,6 +87,7 @@ class InformationState:
         self.coverage = CoverageMap(self.x0)
         prior = self.prior_information(e)
         self.z = prior.copy()
+        self.ledger = {}
         if self.lam < 1.0:
             self.z_prior, self.prior_set_at = prior, 0
 
@@ -138,14 +144,47 @@ class InformationState:
         self.decay_to(last)
         u = (raw - self.x0) / self.scale
         w = self.lam ** (last - pos).astype(float) if self.lam < 1.0 else None
-        self.z += quadric.information(u, w)
         self.coverage.add(raw, w)
-        if gravity is not None and np.any(gravity):
-            r = accel_moments.rows(u[gravity], acc[gravity])
-            if w is None:
-                self.moments += r.T @ r
-            else:
-                self.moments += r.T @ (r * w[gravity][:, None])
+        seg_len, keep = self.config.ledger_segment_samples, self.config.ledger_segments
+        first_kept = last // seg_len - keep + 1
+        if keep <= 0 or int(pos[0]) // seg_len >= first_kept and (
+                int(pos[0]) // seg_len == last // seg_len):
+            parts = [(slice(None), last // seg_len)] if keep > 0 else [(slice(None), None)]
+        else:
+            seg = pos // seg_len
+            cuts = np.flatnonzero(np.diff(seg)) + 1
+            bounds = np.concatenate([[0], cuts, [pos.shape[0]]])
+            parts = [(slice(int(a), int(b)), int(seg[a]) if seg[a] >= first_kept else None)
+                     for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+        for sl, k in parts:
+            wk = None if w is None else w[sl]
+            z = quadric.information(u[sl], wk)
+            self.z += z
+            m = None
+            if gravity is not None and np.any(gravity[sl]):
+                g = gravity[sl]
+                r = accel_moments.rows(u[sl][g], acc[sl][g])
+                m = r.T @ r if wk is None else r.T @ (r * wk[g][:, None])
+                self.moments += m
+            if k is not None:
+                entry = self.ledger.get(k)
+                if entry is None:
+                    self.ledger[k] = entry = [np.zeros_like(self.z),
+                                              np.zeros_like(self.moments)]
+                entry[0] += z
+                if m is not None:
+                    entry[1] += m
+        if keep > 0 and len(self.ledger) > keep:
+            for k in sorted(self.ledger)[: len(self.ledger) - keep]:
+                del self.ledger[k]
+
+    def drop_segment(self, k: int) -> None:
+        """Take ledger segment ``k`` back out of Z and the moments (the coverage keeps
+        its samples: it says where data were seen)."""
+        z, m = self.ledger.pop(k)
+        self.z -= z
+        self.moments -= m
+        self.snapshot = None
 
     def remove(self, raw: np.ndarray, acc: np.ndarray, pos: np.ndarray) -> None:
         """Take samples folded earlier (at arrival positions ``pos``) back out: exact
@@ -158,6 +197,17 @@ class InformationState:
         if np.any(good):
             r = accel_moments.rows(u[good], acc[good])
             self.moments -= r.T @ (r * w[good][:, None])
+        seg = pos // self.config.ledger_segment_samples
+        for k in np.unique(seg):
+            entry = self.ledger.get(int(k))
+            if entry is None:
+                continue
+            sel = seg == k
+            entry[0] -= quadric.information(u[sel], w[sel])
+            g = sel & good
+            if np.any(g):
+                r = accel_moments.rows(u[g], acc[g])
+                entry[1] -= r.T @ (r * w[g][:, None])
         self.snapshot = None
 
     # ------------------------------------------------------------ forgetting
@@ -166,6 +216,9 @@ class InformationState:
         if pos > self.ref_pos and self.lam < 1.0:
             self.z *= self.lam ** (pos - self.ref_pos)
             self.moments *= self.lam ** (pos - self.ref_pos)
+            for entry in self.ledger.values():
+                entry[0] *= self.lam ** (pos - self.ref_pos)
+                entry[1] *= self.lam ** (pos - self.ref_pos)
             if self.coverage is not None:
                 self.coverage.decay(self.lam ** (pos - self.ref_pos))
         self.ref_pos = max(self.ref_pos, pos)
@@ -174,6 +227,9 @@ class InformationState:
         """Multiply every sum by ``keep`` (what is known counts for less)."""
         self.z *= keep
         self.moments *= keep
+        for entry in self.ledger.values():
+            entry[0] *= keep
+            entry[1] *= keep
         self.coverage.decay(keep)
 
     def forget_with_memory(self, memory: float, pos: int) -> None:
@@ -228,6 +284,7 @@ class InformationState:
         self.z_prior = None
         self.prior_coverage = 0.0
         self.coverage = CoverageMap(self.x0)
+        self.ledger = {}
 
     def reseed(self, inliers: np.ndarray, center: np.ndarray) -> None:
         """Restart from the samples ``inliers`` (N, 3) alone, unweighted, with the
@@ -238,6 +295,7 @@ class InformationState:
         self.moments = np.zeros_like(self.moments)
         self.coverage = CoverageMap(center)
         self.coverage.add(inliers)
+        self.ledger = {}  # the inliers are no longer in arrival segments
 
     def renormalise(self, pos: int) -> None:
         """Move the normalisation to the current centre and radius when they drifted
@@ -265,6 +323,9 @@ class InformationState:
         self.moments = pm @ self.moments @ pm.T
         if self.z_prior is not None:
             self.z_prior = quadric.transform_information(self.z_prior, lmat)
+        for entry in self.ledger.values():
+            entry[0] = quadric.transform_information(entry[0], lmat)
+            entry[1] = pm @ entry[1] @ pm.T
         if self.snapshot is not None:
             self.snapshot = (quadric.transform_information(self.snapshot[0], lmat),
                              self.snapshot[1])

@@ -44,6 +44,8 @@ class EstimatorCounters:
     drift_switches: int
     #: returns to the calibration in force before a tracked drift (the bias went away)
     drift_returns: int = 0
+    #: ledger segments taken back out of the information as disturbed (online.ledger)
+    segments_dropped: int = 0
 
     @property
     def received(self) -> int:

@@ -160,3 +160,28 @@ def test_slow_offset_walk_is_tracked_as_drift_and_the_calibration_returns():
     assert c.changes >= 1 or c.drift_returns >= 1  # never a silent new calibration
     later = (t >= 480.0) & (t < 600.0)
     assert _rms(err[later]) <= 1.5 * _rms(err0[later]), (_rms(err[later]), _rms(err0[later]))
+
+
+def test_burst_before_the_first_acceptance_is_taken_back_out():
+    """A figure-8 whose first burst comes while no calibration is in force (and whose
+    bursts fall in directions not yet fitted, where the gates are wider): on main the
+    bursts stayed in the information, heading 0.63 / 1.32 deg and misalignment 0.27 /
+    0.44 deg against 0.03 / 0.05 and 0.02 / 0.01 without bursts. The ledger takes
+    the disturbed segments back out (online.ledger). (Seed 2, not here: its first
+    burst keeps |B| within 1 % and the dip within 1 deg, invisible to the
+    magnetometer and accelerometer; 0.43 deg.)"""
+    for seed in (0, 1):
+        rng = np.random.default_rng([77, seed])
+        dist = sim.Distortion.random(rng, F)
+        clean = sim.figure8(6000, rng, distortion=dist, noise_rel=0.005)
+        rec = _bursts(clean, rng)
+        results = []
+        for r in (clean, rec):
+            est = OnlineCalibrator(field_strength=F)
+            est.update_many(r.raw, r.accel)
+            est.finish()
+            results.append(_calibration_error(est.calibration, r))
+        (h0, a0), (h1, a1) = results
+        assert h1 <= h0 + 0.1, (seed, h1, h0)
+        assert a1 <= a0 + 0.05, (seed, a1, a0)
+        assert est.counters.segments_dropped >= 1
