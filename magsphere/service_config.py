@@ -26,6 +26,8 @@ from magsphere.online.heading_filter import HeadingFilterConfig
 from magsphere.settings import estimator_config_from_table, unknown_key
 
 ENCODINGS = ("json", "binary")
+#: Smallest service.queue_max_bytes: one frame of the largest payload decoded (wire.MAX_PAYLOAD).
+QUEUE_MIN_BYTES = 64 * 1024
 TRANSPORTS = ("zenoh", "can")
 
 
@@ -61,8 +63,29 @@ class ServiceSection:
     #: Bound of the queue between the transport threads and the estimator; when it
     #: is full the oldest frame is dropped (counted) and the newest kept.
     queue_size: int = 10_000
+    #: Bound (bytes of payload) of the same queue: the oldest frames are dropped
+    #: (``queue_full``) to keep the payloads queued under it. A payload larger than
+    #: this or than the decoders' 64 KiB is dropped before it is queued
+    #: (``bad_KIND_frame:too_large``). >= 65536.
+    queue_max_bytes: int = 16 * 1024 * 1024
     #: Most vehicles one process serves in fleet mode (more are counted, dropped).
     max_vehicles: int = 1000
+    #: Fleet: a vehicle with no frame for this long (s) is dropped at the next status
+    #: round (its calibration persisted; a later frame warm-starts it anew), counted
+    #: ``vehicles_expired``. 0 = never.
+    vehicle_idle_s: float = 300.0
+    #: Fleet: when max_vehicles are served, a new vehicle takes the slot of the one
+    #: idle longest if that one has had no frame for at least this long (s; counted
+    #: ``vehicles_evicted``): junk ids cannot lock the real vehicles out. A vehicle
+    #: sending frames more often than this is never evicted.
+    vehicle_evict_idle_s: float = 1.0
+    #: Fleet: most new vehicles admitted per second (a token bucket holding one
+    #: second's worth: a fleet of up to that many joins at once); frames of further
+    #: new ids are dropped in the transport callback, before the queue, counted
+    #: ``new_vehicle_rate`` (their vehicle gets in as tokens come back). A pipeline
+    #: costs about 1.3 ms to create here (500/s: 65 % of a core): a burst of new ids
+    #: must not fill the queue and push the served vehicles' frames out of it.
+    new_vehicles_per_s: float = 500.0
     #: Fuse a gyro stream with the magnetic heading (Kalman filter, table [gyro]).
     gyro_fusion: bool = False
     #: Longest wait (s) of a raw sample for the accelerometer sample of its time when
@@ -105,6 +128,14 @@ class ServiceSection:
         for name in ("queue_size", "max_vehicles", "estimator_backlog"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"service.{name}: must be >= 1, got {getattr(self, name)!r}")
+        for name in ("vehicle_idle_s", "vehicle_evict_idle_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ConfigError(f"service.{name}: must be >= 0 s, got {v!r}")
+        _positive("service.new_vehicles_per_s", self.new_vehicles_per_s)
+        if self.queue_max_bytes < QUEUE_MIN_BYTES:
+            raise ConfigError(f"service.queue_max_bytes: must be >= {QUEUE_MIN_BYTES} (one "
+                              f"largest frame), got {self.queue_max_bytes!r}")
         for name in ("mount", "imu_mount"):
             m = np.array(getattr(self, name), dtype=float)
             # entries of a rotation lie in [-1, 1]: checked first, so that a huge
@@ -165,6 +196,8 @@ class KeysSection:
     calibration: str = "vehicle/{vehicle}/mag/calibration"
     status: str = "vehicle/{vehicle}/mag/status"
     alive: str = "vehicle/{vehicle}/alive/magsphere"
+    #: queryable: an operator's answer to a held calibration move ([persistence])
+    confirm: str = "vehicle/{vehicle}/mag/confirm"
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -247,6 +280,17 @@ class ChecksSection:
     #: A step forward in sample time longer than this (s) is counted as a gap
     #: ("mag_gaps"); the sample is used. > 0.
     gap_s: float = 5.0
+    #: A sample (raw, accelerometer or gyro, as it arrives) more than this many mean
+    #: intervals of its stream ahead of the stream's newest sample is held until the
+    #: stream's next sample: if that one is older, the held one was stamped in the
+    #: future and is dropped ("mag_time_future", "accel_time_future",
+    #: "gyro_time_future"), else it is used (a real gap). One future-stamped frame
+    #: then never blocks the genuine samples after it (magsphere/ahead_guard.py).
+    #: 0 = no guard; else > 1.
+    future_jump_periods: float = 3.0
+    #: Longest wait (s, arrival time) of such a held sample for the next sample of
+    #: its stream; it is then used. In (0, 10].
+    future_hold_s: float = 0.5
     #: Relative tolerance of |corrected field| around the calibration's field strength:
     #: outside [1 - tol, 1 + tol] the field is disturbed and the heading of that sample
     #: is published as null ("heading_withheld_field"; the sample still goes to the
@@ -259,6 +303,20 @@ class ChecksSection:
     #: The same for the accelerometer and gyro ("accel_wrong_sensor",
     #: "gyro_wrong_sensor"). -1 = the id of the first sample of each stream.
     imu_sensor_id: int = -1
+    #: Two sources on one raw key: a raw sample whose seq does not follow the one
+    #: before (not greater, and not the same t and seq: a duplicate), or whose t
+    #: steps back by less than clock_reset_s, is an interleaving event; this many
+    #: events among the last two_sources_window raw samples flag two publishers
+    #: ("mag_two_sources" counts the events). One sensor gives at most one per seq
+    #: wrap (CAN: 256 samples) or restart. 0 = no check.
+    two_sources_events: int = 3
+    #: Raw samples (a count) the interleaving events are counted over. >= 1.
+    two_sources_window: int = 100
+    #: While two sources are flagged, no raw sample is folded into the estimator
+    #: (the calibration in force is kept; headings are still published and the
+    #: status says "two_sources": true), so an interleaved second publisher cannot
+    #: move the calibration. false: only counted.
+    two_sources_freeze: bool = True
 
     def __post_init__(self) -> None:
         for name in ("stuck_s", "mag_range", "field_tolerance"):
@@ -270,10 +328,69 @@ class ChecksSection:
                               f"{self.max_norm_ratio!r}")
         _positive("checks.clock_reset_s", self.clock_reset_s)
         _positive("checks.gap_s", self.gap_s)
+        if not (math.isfinite(self.future_jump_periods) and (
+                self.future_jump_periods == 0 or self.future_jump_periods > 1)):
+            raise ConfigError(f"checks.future_jump_periods: must be 0 (no guard) or > 1, "
+                              f"got {self.future_jump_periods!r}")
+        if not (math.isfinite(self.future_hold_s) and 0 < self.future_hold_s <= 10):
+            raise ConfigError(f"checks.future_hold_s: must be in (0, 10] s, got "
+                              f"{self.future_hold_s!r}")
         for name in ("sensor_id", "imu_sensor_id"):
             v = getattr(self, name)
             if not -1 <= v <= 65535:
                 raise ConfigError(f"checks.{name}: must be -1 or in [0, 65535], got {v!r}")
+        if self.two_sources_events < 0:
+            raise ConfigError(f"checks.two_sources_events: must be >= 0, got "
+                              f"{self.two_sources_events!r}")
+        if not 1 <= self.two_sources_window <= 100_000:
+            raise ConfigError(f"checks.two_sources_window: must be in [1, 100000], got "
+                              f"{self.two_sources_window!r}")
+
+
+@dataclass(frozen=True)
+class PersistenceSection:
+    """``[persistence]``: what may be written to the state folder without an operator.
+
+    A calibration whose heading change against the persisted one (the worst level
+    heading, at the estimator's reference inclination; magsphere/confirmation.py)
+    exceeds ``confirm_move_above_deg`` is held for an operator's confirmation (the
+    Zenoh query ``vehicle/ID/mag/confirm?action=accept|reject``, docs/service.md):
+    not persisted, and not put in force unless ``unconfirmed_in_force``.
+    """
+
+    #: Heading change (deg, worst level heading) above which a new calibration
+    #: needs an operator's confirmation before it is persisted. Successive
+    #: acceptances of one vehicle move the heading by well under 1 deg; a new
+    #: payload or a poisoned stream by tens. 0 = never ask. In [0, 180].
+    confirm_move_above_deg: float = 5.0
+    #: A held calibration is put in force (headings computed with it, flagged in
+    #: the status) instead of keeping the persisted one until it is confirmed.
+    unconfirmed_in_force: bool = False
+    #: A persisted calibration resting on fewer samples than this (its
+    #: ``quality.samples``; 3000 = 60 s at 50 Hz) is young: a new one with twice its
+    #: samples replaces it without asking whatever it moves (a cold start's first
+    #: fit is often degrees off). From this many on, every larger move is held.
+    #: 0 = never young. >= 0.
+    confirm_after_samples: int = 3000
+    #: The threshold grows by this many times the combined 1-sigma heading
+    #: uncertainty (deg) of the persisted and the new calibration: a move their own
+    #: uncertainty explains is a refinement (the worst heading of a sinusoidal
+    #: error is about 1.4 times its RMS; 4 is about 3 sigma of it). A poisoner's
+    #: move against a well-informed calibration (sigma 0.02 deg) meets the threshold
+    #: almost as configured. >= 0.
+    confirm_sigmas: float = 4.0
+
+    def __post_init__(self) -> None:
+        c = self.confirm_sigmas
+        if not (isinstance(c, (int, float)) and math.isfinite(c) and 0 <= c <= 100):
+            raise ConfigError(f"persistence.confirm_sigmas: must be in [0, 100], got {c!r}")
+        if self.confirm_after_samples < 0:
+            raise ConfigError(f"persistence.confirm_after_samples: must be >= 0, got "
+                              f"{self.confirm_after_samples!r}")
+        v = self.confirm_move_above_deg
+        if not (isinstance(v, (int, float)) and math.isfinite(v) and 0 <= v <= 180):
+            raise ConfigError(f"persistence.confirm_move_above_deg: must be in [0, 180] deg, "
+                              f"got {v!r}")
 
 
 @dataclass(frozen=True)
@@ -446,6 +563,7 @@ class ServiceConfig:
     checks: ChecksSection = field(default_factory=ChecksSection)
     fleet: FleetSection = field(default_factory=FleetSection)
     ros2: Ros2Section = field(default_factory=Ros2Section)
+    persistence: PersistenceSection = field(default_factory=PersistenceSection)
 
     def __post_init__(self) -> None:
         if self.fleet.shard and (self.service.vehicle != "*" or self.service.transport != "zenoh"
@@ -567,6 +685,7 @@ def apply_flags(
     shard: bool | None = None,
     instance_id: str | None = None,
     ros2: bool | None = None,
+    insecure_listen: bool | None = None,
 ) -> ServiceConfig:
     """Command-line flags over the file (only the flags given)."""
     svc, zen = cfg.service, cfg.zenoh
@@ -584,6 +703,8 @@ def apply_flags(
         zen_changes["listen"] = tuple(listen)
     if connect:
         zen_changes["connect"] = tuple(connect)
+    if insecure_listen:
+        zen_changes["allow_unauthenticated_remote"] = True
     fleet_changes: dict[str, Any] = {}
     if shard:
         fleet_changes["shard"] = True

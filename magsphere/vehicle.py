@@ -34,6 +34,9 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from magsphere import vehicle_id
+from magsphere.ahead_guard import AheadGuard
+from magsphere.confirmation import ConfirmOutcome, MoveGuard
+from magsphere.estimator_thread import DeferredEstimator
 from magsphere.online.config import EstimatorConfig
 from magsphere.online.estimator import OnlineCalibrator
 from magsphere.online.heading import magnetic_heading_deg_scalar, true_heading_deg_scalar
@@ -49,7 +52,8 @@ from magsphere.online.types import (
 )
 from magsphere.pairing import AlignmentConfig, History, StreamAligner
 from magsphere.persistence import PersistError, load_calibration, save_calibration
-from magsphere.service_config import ChecksSection
+from magsphere.service_config import ChecksSection, PersistenceSection
+from magsphere.sources import SourceWatch
 
 log = logging.getLogger(__name__)
 
@@ -76,7 +80,8 @@ FAULTS = ("mag_wrong_sensor", "mag_duplicate", "mag_time_backwards", "mag_zero",
           "mag_saturated", "mag_stuck", "mag_implausible", "mag_clock_resets", "mag_gaps",
           "mag_rate_changes", "mag_norm_reference_resets", "accel_wrong_sensor",
           "accel_zero", "accel_clock_resets", "gyro_wrong_sensor", "gyro_clock_resets",
-          "heading_withheld_field")
+          "heading_withheld_field", "mag_time_future", "accel_time_future",
+          "gyro_time_future", "mag_two_sources")
 
 #: Oldest gyro sample (s before a raw sample) the gyro filter propagates with.
 GYRO_MAX_GAP_S = 1.0
@@ -101,6 +106,8 @@ class VehicleCounters:
     # persistence
     persisted: int = 0        # calibration records written
     persist_failures: int = 0  # writes that failed (retried after PERSIST_RETRY_S)
+    persist_lost: int = 0     # calibrations never persisted: the last attempt (shutdown,
+    #                           the vehicle dropped) failed too; each one logged
     mag_out_of_order: int = 0  # raw samples older than the one before
     # alignment (magsphere.pairing.AlignmentCounters)
     mag_held: int = 0
@@ -125,6 +132,13 @@ class VehicleCounters:
     gyro_wrong_sensor: int = 0
     gyro_clock_resets: int = 0
     heading_withheld_field: int = 0
+    # a lone sample stamped ahead of its stream, dropped (magsphere/ahead_guard.py)
+    mag_time_future: int = 0
+    accel_time_future: int = 0
+    gyro_time_future: int = 0
+    mag_two_sources: int = 0
+    # raw samples not folded into the estimator while two sources were flagged
+    mag_not_estimated_two_sources: int = 0
 
     def faults(self) -> dict[str, int]:
         """The sample-check counters (the status's ``faults``)."""
@@ -177,6 +191,8 @@ class VehicleSettings:
     mount: tuple[tuple[float, ...], ...] = _IDENTITY
     #: The same for accelerometer and gyro values (``service.imu_mount``).
     imu_mount: tuple[tuple[float, ...], ...] = _IDENTITY
+    #: Operator confirmation of large calibration moves (``[persistence]``).
+    persistence: PersistenceSection = PersistenceSection()
 
 
 class VehiclePipeline:
@@ -198,7 +214,8 @@ class VehiclePipeline:
         self._gyro_t: float | None = None
         self.counters: dict[str, int] = {
             "mag_in": 0, "accel_in": 0, "gyro_in": 0, "headings_out": 0, "level_assumed": 0,
-            "persisted": 0, "persist_failures": 0, "mag_out_of_order": 0,
+            "persisted": 0, "persist_failures": 0, "persist_lost": 0, "mag_out_of_order": 0,
+            "mag_not_estimated_two_sources": 0,
         }
         self.faults: dict[str, int] = dict.fromkeys(FAULTS, 0)
         #: Why the last refused raw sample was refused (a key of faults).
@@ -216,6 +233,7 @@ class VehiclePipeline:
         self._norm_seed: list[float] = []
         self._implausible_run = 0
         self._ratio2 = ck.max_norm_ratio ** 2
+        self._two_sources_freeze = ck.two_sources_freeze and ck.two_sources_events > 0
         self._field_lo2 = (1.0 - min(ck.field_tolerance, 1.0)) ** 2
         self._field_hi2 = (1.0 + ck.field_tolerance) ** 2
         self._rate_n = 0  # sample-rate watch: intervals in the block, their sum
@@ -227,15 +245,28 @@ class VehiclePipeline:
         self._dirty = False
         self.warm_start_error: str | None = None
         initial = self._load()
-        self.estimator = OnlineCalibrator(
-            settings.estimator, field_strength=settings.field_strength, units=settings.units,
-            convention=settings.convention, initial=initial,
-        )
+        self.estimator = self._new_estimator(initial)
+        pers = settings.persistence
+        #: The persisted calibration, the one in force and a move held for an
+        #: operator (magsphere/confirmation.py).
+        self.guard = MoveGuard(initial, pers.confirm_move_above_deg,
+                               settings.estimator.reference_inclination_deg,
+                               pers.unconfirmed_in_force, settings.vehicle,
+                               pers.confirm_after_samples, pers.confirm_sigmas)
+        self.sources = SourceWatch(ck.two_sources_events, ck.two_sources_window)
         self._coef_of: Calibration | None = None  # the calibration self._coef is of
         self._coef: tuple[tuple[float, ...], tuple[float, ...]] = ((), ())
         self._published: Calibration | None = initial  # a warm start is not a change
         self._announced: Calibration | None = None
         self._last_mag_t = -math.inf
+        # a lone sample stamped ahead of its stream is held until the next one
+        # (magsphere/ahead_guard.py), per stream as it arrives (take_*)
+        self._ahead = {k: AheadGuard(ck.future_jump_periods, ck.future_hold_s,
+                                     ck.clock_reset_s) for k in ("mag", "accel", "gyro")}
+        self._mag_ahead = self._ahead["mag"]
+        #: When (monotonic s) a sample held by an ahead guard is used at the latest
+        #: (inf: none held); release_due must be called by then.
+        self.ahead_deadline = math.inf
 
     # -------------------------------------------------------------- state file
     @property
@@ -260,10 +291,16 @@ class VehiclePipeline:
             log.info("%s: warm start from %s", self.settings.vehicle, path)
         return cal
 
+    def _new_estimator(self, initial: Calibration | None) -> OnlineCalibrator:
+        s = self.settings
+        return OnlineCalibrator(s.estimator, field_strength=s.field_strength, units=s.units,
+                                convention=s.convention, initial=initial)
+
     def persist_if_due(self) -> None:
-        """Write the calibration in force when it changed (retrying after failures)."""
+        """Write the calibration in force when it changed (retrying after failures);
+        a move held for an operator's confirmation is not written."""
         path = self.state_path
-        cal = self.estimator.calibration
+        cal = self.guard.to_persist
         if path is None or cal is None or not self._dirty or self._now() < self._persist_due_at:
             return
         try:
@@ -278,6 +315,54 @@ class VehiclePipeline:
         self._dirty = False
         self.persist_error = None
         self.counters["persisted"] += 1
+        self.guard.persisted_now(cal)
+
+    def confirm(self, action: str, want_id: int | None) -> dict:
+        """An operator's answer to a held calibration move (``action`` "accept" or
+        "reject"; ``want_id`` the pending id it answers, None: the one pending now).
+
+        Accepted: the held calibration goes in force and is persisted now. Rejected:
+        the persisted one is back in force and the estimator starts again from it
+        (as after a restart), so the refused information is not kept.
+        """
+        if action not in ("accept", "reject"):
+            return {"result": ConfirmOutcome.BAD_REQUEST.value,
+                    "message": "action must be accept or reject"}
+        g = self.guard
+        pending_id = g.pending_id
+        outcome = g.resolve(action == "accept", want_id)
+        if outcome is ConfirmOutcome.ACCEPTED:
+            self._dirty = True
+            self._persist_due_at = 0.0
+            self.persist_if_due()
+        elif outcome is ConfirmOutcome.REJECTED:
+            self._restart_estimator(g.persisted)
+        return {"result": outcome.value, "pending_id": pending_id,
+                "persisted": outcome is ConfirmOutcome.ACCEPTED and g.to_persist is None,
+                "persist_error": self.persist_error}
+
+    def _restart_estimator(self, initial: Calibration | None) -> None:
+        old = self.estimator
+        new: Any = self._new_estimator(initial)
+        if isinstance(old, DeferredEstimator):  # the service's estimator thread
+            new = old.thread.wrap(new)
+        self.estimator = new
+        self._published = new.calibration
+
+    def persist_final(self) -> bool:
+        """The last attempt to write an unsaved calibration (at shutdown, or when the
+        vehicle is dropped), whatever the retry wait: True when nothing unsaved is
+        left. A failure is logged as the calibration lost and counted
+        (``persist_lost``); it is never dropped silently."""
+        self._persist_due_at = 0.0
+        self.persist_if_due()
+        if not self._dirty or self.state_path is None or self.estimator.calibration is None:
+            return True
+        self.counters["persist_lost"] += 1
+        log.error("%s: the calibration in force was never persisted and is lost (last "
+                  "attempt: %s); the next start begins from the previous record in %s",
+                  self.settings.vehicle, self.persist_error, self.settings.state_dir)
+        return False
 
     # ------------------------------------------------------ frames as they arrive
     def take_mag(self, s: MagSample, arrived_s: float) -> HeadingOutput | MagAnswer | None:
@@ -291,6 +376,11 @@ class VehiclePipeline:
         m = self._mount
         if m is not None:
             s = MagSample(s.t_s, s.seq, tuple(m @ np.asarray(s.field)), s.sensor_id)
+        if not self._mag_ahead.plain(s.t_s):
+            return self._take_mag_ahead(s, arrived_s)
+        return self._take_mag_now(s, arrived_s)
+
+    def _take_mag_now(self, s: MagSample, arrived_s: float) -> HeadingOutput | MagAnswer | None:
         al = self.aligner
         if not al.must_wait(s.t_s, arrived_s):
             # used now (an exception goes to the caller, which counts it for the frame)
@@ -302,6 +392,41 @@ class VehiclePipeline:
             return self._answer(al.pop_held(), True)
         return None
 
+    def _take_mag_ahead(self, s: MagSample, arrived_s: float) -> list[MagAnswer]:
+        """take_mag of a sample its ahead guard did not pass: the answers of what
+        was decided (the held one dropped as stamped in the future, or used)."""
+        use, dropped = self._mag_ahead.take(s, s.t_s, self._now())
+        out = [] if dropped is None else [self._future("mag", dropped)]
+        for x in use:
+            out.extend(self._as_answers(x, self._take_mag_now(x, arrived_s)))
+        self._ahead_due()
+        return out
+
+    def _future(self, kind: str, s: Any) -> MagAnswer | None:
+        """Count a sample dropped as stamped in the future; a raw one is answered."""
+        reason = f"{kind}_time_future"
+        self.faults[reason] += 1
+        log.debug("%s: a %s sample stamped %.3f s ahead of its stream was dropped",
+                  self.settings.vehicle, kind, s.t_s - self._ahead[kind].last_t)
+        return _new_answer(MagAnswer, (s, None, reason, False)) if kind == "mag" else None
+
+    @staticmethod
+    def _as_answers(s: MagSample, got: HeadingOutput | MagAnswer | None) -> list[MagAnswer]:
+        if got is None:  # held for its accelerometer sample
+            return []
+        if type(got) is HeadingOutput:
+            return [_new_answer(MagAnswer, (s, got, None, False))]
+        return [got]
+
+    def _ahead_due(self) -> None:
+        g = self._ahead
+        self.ahead_deadline = min(g["mag"].deadline, g["accel"].deadline, g["gyro"].deadline)
+
+    @property
+    def next_deadline(self) -> float:
+        """When (monotonic s) release_due next has something to use (inf: nothing)."""
+        return min(self.aligner.next_deadline, self.ahead_deadline)
+
     def take_accel(self, s: AccelSample, arrived_s: float) -> Iterable[MagAnswer]:
         """An accelerometer sample as it arrived; the answers of the held raw samples
         it lets through (those not newer than it), oldest first, each computed as
@@ -309,6 +434,19 @@ class VehiclePipeline:
         m = self._imu_mount
         if m is not None:
             s = AccelSample(s.t_s, s.seq, tuple(m @ np.asarray(s.accel)), s.sensor_id)
+        g = self._ahead["accel"]
+        if not g.plain(s.t_s):
+            use, dropped = g.take(s, s.t_s, self._now())
+            if dropped is not None:
+                self._future("accel", dropped)
+            out: list[MagAnswer] = []
+            for x in use:  # each one's answers taken before the next is noted
+                out.extend(self._take_accel_now(x, arrived_s))
+            self._ahead_due()
+            return out
+        return self._take_accel_now(s, arrived_s)
+
+    def _take_accel_now(self, s: AccelSample, arrived_s: float) -> Iterable[MagAnswer]:
         al = self.aligner
         early = al.keep_ahead("accel", s)
         if early is not None:
@@ -321,15 +459,48 @@ class VehiclePipeline:
         m = self._imu_mount
         if m is not None:
             s = GyroSample(s.t_s, s.seq, tuple(m @ np.asarray(s.gyro)), s.sensor_id)
+        g = self._ahead["gyro"]
+        if not g.plain(s.t_s):
+            use, dropped = g.take(s, s.t_s, self._now())
+            if dropped is not None:
+                self._future("gyro", dropped)
+            for x in use:
+                self._take_gyro_now(x)
+            self._ahead_due()
+            return
+        self._take_gyro_now(s)
+
+    def _take_gyro_now(self, s: GyroSample) -> None:
         early = self.aligner.keep_ahead("gyro", s)
         if early is not None:
             self.on_gyro(early)
 
     def release_due(self, now_s: float) -> Iterable[MagAnswer]:
         """Answers of the held raw samples whose wait ran out by now_s (all of
-        them with now_s = inf), oldest first."""
+        them with now_s = inf), oldest first; first the samples an ahead guard held
+        whose wait for the next sample of their stream ran out (used now)."""
+        if self.ahead_deadline <= now_s:
+            return self._release_ahead(now_s)
         n = self.aligner.due_by(now_s)
         return self._answer_held(n) if n else ()
+
+    def _release_ahead(self, now_s: float) -> list[MagAnswer]:
+        g = self._ahead
+        out: list[MagAnswer] = []
+        x = g["gyro"].due(now_s)
+        if x is not None:
+            self._take_gyro_now(x)
+        x = g["accel"].due(now_s)
+        if x is not None:
+            out.extend(self._take_accel_now(x, now_s))
+        x = g["mag"].due(now_s)
+        if x is not None:
+            out.extend(self._as_answers(x, self._take_mag_now(x, now_s)))
+        self._ahead_due()
+        n = self.aligner.due_by(now_s)
+        if n:
+            out.extend(self._answer_held(n))
+        return out
 
     def _answer_held(self, n: int) -> Iterable[MagAnswer]:
         if n == 1:  # the usual case: one held sample, no generator needed
@@ -406,17 +577,25 @@ class VehiclePipeline:
         a sample check refused it (counted in faults, reason in last_fault)."""
         self.counters["mag_in"] += 1
         t, f = s.t_s, s.field
+        if self.sources.take(t, s.seq):
+            self.faults["mag_two_sources"] += 1
         fault = (self._check_sensor(s.sensor_id) or self._check_time(t, s.seq)
                  or self._check_value(t, f) or self._check_norm(f))
         if fault is not None:
             return self._refuse(fault)
         acc = self.accel.latest_not_newer(t, self.settings.pair_max_gap_s)  # the aligner's
         est = self.estimator
-        est.update(f, None if acc is None else acc.accel)
+        if self._two_sources_freeze and self.sources.flagged:
+            # an interleaved second publisher: nothing it sends may move the calibration
+            self.counters["mag_not_estimated_two_sources"] += 1
+        else:
+            est.update(f, None if acc is None else acc.accel)
         cal = est.calibration
         if cal is not self._published and cal is not None:
             self._published = cal
-            self._dirty = True
+            self.guard.propose(cal)  # in force and persisted, or held for an operator
+            self._dirty = self.guard.to_persist is not None
+        cal = self.guard.in_force
         out = self._heading(s, cal, acc)
         self.counters["headings_out"] += 1
         return out
@@ -528,8 +707,9 @@ class VehiclePipeline:
         return None if not self._dt_ref else 1.0 / self._dt_ref
 
     def calibration_changed(self) -> Calibration | None:
-        """The calibration in force if it changed since the last call, else None."""
-        cal = self.estimator.calibration
+        """The calibration in force if it changed since the last call, else None
+        (a move held for an operator's confirmation is not in force)."""
+        cal = self.guard.in_force
         if cal is not None and cal is not self._announced:
             self._announced = cal
             return cal
@@ -599,7 +779,7 @@ class VehiclePipeline:
     def status(self) -> dict:
         """Counters and state for the status message (JSON-ready)."""
         st = self.estimator.status
-        cal = self.estimator.calibration
+        cal = self.guard.in_force
         snap = self.snapshot()
         d = {
             "vehicle": self.settings.vehicle,
@@ -619,6 +799,11 @@ class VehiclePipeline:
             "mag_rate_hz": self.mag_rate_hz,
             "persist_error": self.persist_error,
             "warm_start_error": self.warm_start_error,
+            # two publishers interleaved on the raw key (checks.two_sources_*)
+            "two_sources": self.sources.flagged,
+            # how far the calibration in force moved from the persisted one, and a
+            # move held for an operator's confirmation ([persistence])
+            **self.guard.status(),
         }
         if self.filter is not None:
             d["gyro_filter"] = {"accepted": self.filter.accepted,
