@@ -151,7 +151,8 @@ class InformationState:
                 int(pos[0]) // seg_len == last // seg_len):
             parts = [(slice(None), last // seg_len)] if keep > 0 else [(slice(None), None)]
         else:
-            seg = pos // seg_len
+            # one part for what is older than the kept segments, one per kept segment
+            seg = np.maximum(pos // seg_len, first_kept - 1)
             cuts = np.flatnonzero(np.diff(seg)) + 1
             bounds = np.concatenate([[0], cuts, [pos.shape[0]]])
             parts = [(slice(int(a), int(b)), int(seg[a]) if seg[a] >= first_kept else None)
@@ -169,11 +170,11 @@ class InformationState:
             if k is not None:
                 entry = self.ledger.get(k)
                 if entry is None:
-                    self.ledger[k] = entry = [np.zeros_like(self.z),
-                                              np.zeros_like(self.moments)]
-                entry[0] += z
-                if m is not None:
-                    entry[1] += m
+                    self.ledger[k] = [z, np.zeros_like(self.moments) if m is None else m]
+                else:
+                    entry[0] += z
+                    if m is not None:
+                        entry[1] += m
         if keep > 0 and len(self.ledger) > keep:
             for k in sorted(self.ledger)[: len(self.ledger) - keep]:
                 del self.ledger[k]
