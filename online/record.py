@@ -57,6 +57,10 @@ def to_record(
     if software_version is not None:
         rec["software_version"] = software_version
     rec.update(cal.extra)
+    if cal.alignment is None and "alignment" in rec:
+        # an alignment estimate that was refused (misalignment beyond the limit) has no
+        # matrix; under "alignment" the reader (rightly) refuses the whole record
+        rec["alignment_refused"] = rec.pop("alignment")
     if cal.alignment is not None:
         info = dict(cal.extra.get("alignment", {}))
         info["matrix"] = [[float(v) for v in row] for row in cal.alignment]

@@ -185,3 +185,22 @@ def test_burst_before_the_first_acceptance_is_taken_back_out():
         assert h1 <= h0 + 0.1, (seed, h1, h0)
         assert a1 <= a0 + 0.05, (seed, a1, a0)
         assert est.counters.segments_dropped >= 1
+
+
+def test_a_refused_alignment_estimate_leaves_the_record_readable():
+    """A calibration whose alignment estimate was refused (beyond max_misalignment_deg)
+    has no alignment matrix: its record used to carry the estimate under "alignment"
+    without one, and reading it back raised RecordError (seen once as an unreadable
+    state file in tests/test_poison_zenoh.py)."""
+    import json
+
+    from magsphere.online.record import record_from_json, to_record
+    from magsphere.online.types import Calibration, FitQuality, SeedModel
+
+    cal = Calibration(np.zeros(3), np.eye(3), F, "uT", "symmetric", SeedModel(1, 1, 1, 0, 0, 0),
+                      FitQuality(5000, 1.0, 0.01, 2.0, True),
+                      extra={"alignment": {"rotation_deg": [20.0, 0.0, 0.0], "dip_deg": 60.0,
+                                           "refused": "misalignment 20.0 deg > 15.0 deg"}})
+    back = record_from_json(json.dumps(to_record(cal)))
+    assert back.alignment is None
+    assert np.allclose(back.offset, cal.offset)
