@@ -45,7 +45,7 @@ from dataclasses import replace
 import numpy as np
 
 from . import decision as decisions
-from . import drift, quadric
+from . import drift, ledger, quadric
 from .candidates import (
     CandidateFitter,
     coefficient_covariance,
@@ -64,6 +64,7 @@ from .types import Calibration, Ellipsoid, EstimatorState, FitModel, Reason
 from .uncertainty import CalibrationSpread, spread_from_fit
 
 _CHUNK = 1 << 16  # vectorised path: samples per block (stays in cache)
+LEDGER_ROUNDS = 3  # rounds of the disturbed-segment check per evaluation
 
 
 class OnlineCalibrator:
@@ -114,6 +115,9 @@ class OnlineCalibrator:
         self._gate = Gate(cfg)
         self._intake = Intake(cfg)
         self._recent = RecentRing(cfg.recent_samples)
+        # the latest in-range arrivals, used or not: what a return to the calibration
+        # from before a drift is judged on (online.drift_tracker keeps that one)
+        self._arrivals = RecentRing(cfg.recent_samples)
         self._fitter = CandidateFitter(cfg, field_strength, self.units, convention,
                                        inclination_deg)
         self._drift = DriftTracker(cfg)
@@ -137,6 +141,8 @@ class OnlineCalibrator:
         self.n_acceptances = 0
         self.n_changes = 0
         self.n_reseeds = 0
+        self.n_drift_returns = 0
+        self.n_segments_dropped = 0
         # state
         self.state = EstimatorState.COLLECTING
         self.reason = Reason.TOO_FEW_SAMPLES
@@ -240,6 +246,8 @@ class OnlineCalibrator:
         if info.x0 is not None:
             absurd = gate.far_from(raw, info.x0, info.scale, absurd)
         n_absurd = int(np.count_nonzero(absurd))
+        if self._drift.before is not None:
+            self._arrivals.remember(raw[~absurd] if n_absurd else raw)
         with np.errstate(over="ignore", invalid="ignore"):
             flags = (gate.outliers(raw, acc, self.calibration) if info.x0 is not None
                      else absurd.copy())
@@ -248,8 +256,24 @@ class OnlineCalibrator:
             # the disturbance window, but never near the information matrix
             self.n_out_of_range += n_absurd
             flags = flags | absurd
-        self._intake.add(raw, acc, flags)
+        cal = self.calibration
+        if cal is None or not gate.gating:
+            spike_gate = self.config.spike_gate_rel * info.scale
+        elif cal.model is not FitModel.ELLIPSOID:
+            spike_gate = self.config.spike_gate_rel * cal.ellipsoid.mean_radius
+        else:
+            spike_gate = 0.0  # a full model's magnitude gate (a few noise sigmas) is tighter
+        self._intake.add(raw, acc, flags, spike_gate)
         self._use_ready(final=False)
+
+    def _regate_pending(self) -> None:
+        """Gate the samples still in the disturbance window against the gate now in
+        force (a calibration accepted, or a cold-start gate set): every sample
+        decided from now on passes the same gate, whenever it arrived."""
+        it = self._intake
+        if it.raw.shape[0] and self._info.x0 is not None:
+            with np.errstate(over="ignore", invalid="ignore"):
+                it.regate(self._gate.outliers(it.raw, it.acc, self.calibration))
 
     def _use_ready(self, *, final: bool) -> None:
         """Fold the samples whose disturbance window is complete and that it let through."""
@@ -283,7 +307,13 @@ class OnlineCalibrator:
         if self._gate.cold_ref is not None and bad:
             self._gate.drop_cold_ref()
             self._intake.forget_bad_fraction()
+        back = self._return_before()
+        if back is not None:
+            self._last_decision = back
+            return back
         grew = self._n_fit - self._n_fit_at_fit >= cfg.evaluate_growth * n_eff
+        if self._drop_disturbed_segments():
+            grew = True  # the information lost a disturbed stretch: fit again now
         # drift checks go with the candidate fits (evaluate_growth), and at least
         # every drift_check_every samples: cheap on long static runs
         drift_note = self._drift.check(
@@ -301,6 +331,60 @@ class OnlineCalibrator:
             self.message = f"{self.message}; {drift_note}"
         self._last_decision = decision
         return decision
+
+    def _drop_disturbed_segments(self) -> int:
+        """Under a full-ellipsoid calibration in force, take the ledger segments whose
+        residual is systematic out of the information (see :func:`ledger.disturbed`):
+        a later clean stretch repairs what an undetected disturbance bent. Returns how
+        many were dropped."""
+        cal, info = self.calibration, self._info
+        if (cal is None or cal.model is not FitModel.ELLIPSOID or not self._gate.gating
+                or len(info.ledger) < 2):
+            return 0
+        info.decay_to(self._intake.n_decided)
+        dropped = 0
+        for _ in range(LEDGER_ROUNDS):
+            # each round against what is left: a burst spread over two segments is
+            # found in its larger part first, then in the rest
+            bad = ledger.disturbed(info, cal, self.config.ledger_residual_factor)
+            for k in bad:
+                info.drop_segment(k)
+            dropped += len(bad)
+            if not bad:
+                break
+        self.n_segments_dropped += dropped
+        return dropped
+
+    def _return_before(self) -> Decision | None:
+        """The calibration in force before the latest tracked drift goes back into
+        force when it fits the latest arrivals (gated or not: the calibration in
+        force gates out what would show the bias gone) clearly better than the one
+        in force (:func:`decision.returned`): a bias that walked in and went away.
+        Its information comes back with it; the samples used since it was kept are
+        left out (they saw the bias)."""
+        before = self._drift.before
+        if (before is None or self.calibration is None
+                or self._arrivals.n < self.config.evaluate_every // 2):
+            return None
+        latest = self._arrivals.samples()
+        d = decisions.returned(self.config, before[0], recent_error(before[0], latest),
+                               recent_error(self.calibration, latest))
+        if d is None:
+            return None
+        # the information of then (decayed by the time since, if the fit forgets):
+        # what the drift memory or a restart's fresh fit holds saw a ring at most
+        self._info = before[2]
+        self._info.snapshot = None
+        self._n_fit = max(self._n_fit, int(self._info.weight))
+        self._n_fit_at_fit = self._n_fit
+        self._recent.clear()
+        self._recent.remember(latest)
+        self._intake.forget_bad_fraction()
+        self._apply(d)
+        self._gate.enforce(before[0], before[1])  # the cells it was fitted on
+        self._drift.returned(self._intake.n_decided)
+        self.n_drift_returns += 1
+        return d
 
     def _judge(self, *, final: bool) -> Decision:
         """Fit the best candidate, compare it with the calibration in force on the
@@ -367,6 +451,7 @@ class OnlineCalibrator:
             self.model = d.model
             self.n_acceptances += 1
             self._gate.enforce(d.candidate, info.covered_cells(d.candidate.offset))
+            self._regate_pending()
             if first:
                 self._purge_recent_outliers()
             if (
@@ -404,7 +489,8 @@ class OnlineCalibrator:
         can replace the one that had them (see :meth:`Gate.purge_flags`)."""
         ring = self._recent
         pos = ring.pos[: ring.n]
-        flags = self._gate.purge_flags(ring.samples(), self.calibration) & (pos >= 0)
+        flags = self._gate.purge_flags(ring.samples(), self.calibration,
+                                       ring.acc[: ring.n]) & (pos >= 0)
         if not np.any(flags):
             return 0
         self._next_eval = min(self._next_eval, self.n_arrived + self.config.evaluate_every)
@@ -436,6 +522,7 @@ class OnlineCalibrator:
         self._recent.clear()
         self._recent.remember(inl)
         self._gate.cold_start(e)
+        self._regate_pending()
         self.n_reseeds += 1
         return True
 
@@ -473,13 +560,15 @@ class OnlineCalibrator:
             bad_accel=self.n_bad_accel, dynamic_accel=self.n_dynamic_accel,
             purged=self.n_purged, evaluations=self.n_evaluations,
             acceptances=self.n_acceptances, changes=self.n_changes, reseeds=self.n_reseeds,
-            drift_switches=self._drift.n_switches,
+            drift_switches=self._drift.n_switches, drift_returns=self.n_drift_returns,
+            segments_dropped=self.n_segments_dropped,
         )
 
     @property
     def status(self) -> EstimatorStatus:
         """A snapshot of counters and state."""
         c = self.counters
+        shift = self._drift.last_shift
         return EstimatorStatus(
             state=self.state, reason=self.reason, message=self.message,
             samples_received=c.received, samples_used=c.used, outliers=c.outliers,
@@ -487,6 +576,8 @@ class OnlineCalibrator:
             pending=c.pending, evaluations=c.evaluations, acceptances=c.acceptances,
             changes=c.changes, coverage=self.last_coverage, model=self.model,
             drift_mode=self.drift_mode, counters=c,
+            drift_shift_rel=None if shift is None else shift.magnitude,
+            drift_shift_sigmas=None if shift is None else shift.sigmas,
         )
 
     @property

@@ -78,6 +78,9 @@ class Reason(enum.StrEnum):
     #: an offset/radius combination the data do not determine (a level ring's
     #: vertical offset): the message names the fix (tilt, or give the inclination)
     NOT_OBSERVABLE = "not observable"
+    #: the calibration from before a tracked drift fits the recent samples again
+    #: (the bias went away): it is back in force
+    RETURNED = "returned to the calibration before the drift"
 
 
 @dataclass(frozen=True, slots=True)

@@ -70,10 +70,13 @@ def test_a_refused_alignment_is_written_and_read_back_without_a_matrix():
     cal = est.calibration
     assert cal is not None and cal.alignment is None
     assert "refused" in cal.extra["alignment"] and "matrix" not in cal.extra["alignment"]
-    back = from_record(json.loads(json.dumps(to_record(cal))))
-    assert back.alignment is None and "refused" in back.extra["alignment"]
-    assert np.allclose(back.offset, cal.offset)
-    broken = json.loads(json.dumps(to_record(cal)))
-    del broken["alignment"]["refused"]
+    written = json.loads(json.dumps(to_record(cal)))
+    back = from_record(written)
+    assert back.alignment is None and np.allclose(back.offset, cal.offset)
+    # a record written before the estimate moved to "alignment_refused" loads too
+    legacy = dict(written)
+    legacy["alignment"] = legacy.pop("alignment_refused", cal.extra["alignment"])
+    assert from_record(legacy).alignment is None
+    del legacy["alignment"]["refused"]
     with pytest.raises(CalibrationError, match="alignment"):
-        from_record(broken)
+        from_record(legacy)
