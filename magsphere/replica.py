@@ -14,6 +14,19 @@ Records are ordered by their ``created`` time; an older one never replaces a
 newer one. Disk writes run on a thread of their own (a transport thread must not
 wait for an fsync); the last record of a vehicle waiting there replaces the one
 before it.
+
+Around a handover the file and the pipeline meet, and the file must never be a
+record behind the newest one seen:
+
+* **out** (this instance drops its pipeline): records the new owner published
+  during the handover window were not written (the pipeline still owned the
+  file), and the pipeline's last persist wrote its own, older one. The caller
+  calls :meth:`RecordReplica.handed_out` after the pipeline is gone: the newest
+  record held is written again.
+* **in** (a pipeline is about to be created): a record still waiting for the
+  writer thread would be skipped once the pipeline exists, and the pipeline
+  would load the one before it. The caller calls :meth:`RecordReplica.write_now`
+  first.
 """
 
 from __future__ import annotations
@@ -67,9 +80,13 @@ class RecordReplica:
         self._wake = threading.Condition(self._lock)
         self._records: dict[str, tuple[datetime.datetime, bytes, str]] = {}
         self._pending: dict[str, str] = {}  # vehicle -> record text to write
+        # held from taking a pending record to its write done: write_now must not
+        # return while the writer thread is still writing that vehicle's file
+        self._io = threading.Lock()
         self._closed = False
         self.counters: dict[str, int] = {o.value: 0 for o in Offer}
-        self.counters.update(written=0, write_failures=0, skipped_served=0)
+        self.counters.update(written=0, write_failures=0, skipped_served=0,
+                             rewritten_after_handover=0)
         self._thread: threading.Thread | None = None
 
     # ------------------------------------------------------------- intake
@@ -118,6 +135,30 @@ class RecordReplica:
             items = [(v, e[1]) for v, e in self._records.items()]
         return [(f"{prefix}/{v}", p, ENCODING_JSON) for v, p in items]
 
+    # ---------------------------------------------------------- handovers
+    def handed_out(self, vehicle: str) -> bool:
+        """``vehicle``'s pipeline here is gone: queue the newest record held for disk
+        (it may be newer than the one that pipeline persisted last). False if none."""
+        with self._lock:
+            e = self._records.get(vehicle)
+            if e is None or self.state_dir is None:
+                return False
+            self._pending[vehicle] = e[2]
+            self._wake.notify()
+        self.counters["rewritten_after_handover"] += 1
+        return True
+
+    def write_now(self, vehicle: str) -> bool:
+        """Write ``vehicle``'s pending record on the calling thread, before a pipeline
+        for it is created (which loads the file). False if nothing was pending."""
+        with self._io:
+            with self._lock:
+                text = self._pending.pop(vehicle, None)
+            if text is None:
+                return False
+            self._write(vehicle, text)
+        return True
+
     # --------------------------------------------------------------- disk
     def start(self) -> None:
         if self.state_dir is None or self._thread is not None:
@@ -128,12 +169,13 @@ class RecordReplica:
     def flush(self) -> None:
         """Write what is pending now, on the calling thread."""
         while True:
-            with self._lock:
-                if not self._pending:
-                    return
-                vehicle = next(iter(self._pending))
-                text = self._pending.pop(vehicle)
-            self._write(vehicle, text)
+            with self._io:
+                with self._lock:
+                    if not self._pending:
+                        return
+                    vehicle = next(iter(self._pending))
+                    text = self._pending.pop(vehicle)
+                self._write(vehicle, text)
 
     def _run(self) -> None:
         while True:
@@ -142,9 +184,13 @@ class RecordReplica:
                     self._wake.wait()
                 if self._closed and not self._pending:
                     return
-                vehicle = next(iter(self._pending))
-                text = self._pending.pop(vehicle)
-            self._write(vehicle, text)
+            with self._io:
+                with self._lock:
+                    if not self._pending:  # write_now took it meanwhile
+                        continue
+                    vehicle = next(iter(self._pending))
+                    text = self._pending.pop(vehicle)
+                self._write(vehicle, text)
 
     def _write(self, vehicle: str, text: str) -> None:
         if self._has_pipeline(vehicle):  # its pipeline persists its own record

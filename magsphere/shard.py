@@ -157,8 +157,13 @@ class FleetShard:
         return accept
 
     def admits(self, vehicle: str) -> bool:
-        """May a pipeline be created for ``vehicle`` (Service.admit)."""
-        return self.ownership.serves(vehicle)
+        """May a pipeline be created for ``vehicle`` (Service.admit); when it may, the
+        record still waiting for the replica's writer is on disk first (the pipeline
+        loads the file)."""
+        if not self.ownership.serves(vehicle):
+            return False
+        self.replica.write_now(vehicle)
+        return True
 
     # ----------------------------------------------------- processing thread
     def tick(self) -> None:
@@ -167,6 +172,9 @@ class FleetShard:
             try:
                 self.service.forget(vid)
                 self._forget_outputs(vid)
+                # after the pipeline's last persist: the new owner's newer records,
+                # skipped while the pipeline owned the file, replace its own
+                self.replica.handed_out(vid)
             except Exception:
                 log.exception("fleet: handing over vehicle %s failed", vid)
                 continue

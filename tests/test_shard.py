@@ -179,6 +179,88 @@ def test_replica_writer_thread_writes_what_is_offered(tmp_path) -> None:
     assert load_calibration(calibration_path(str(tmp_path), "v2")) is not None
 
 
+class _StubClock:
+    """Ownership's clock, moved by hand (the handover window)."""
+
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def _fleet_shard(tmp_path, vehicle: str, window_s: float = 1.0):
+    """A FleetShard over a real Service (state folder tmp_path), no Zenoh: the link is
+    only used by join/announce, which these tests do not call. ``vehicle`` is owned
+    here ("a") while "b" is not live."""
+    from magsphere.service import Service
+    from magsphere.shard import FleetShard
+
+    cfg = apply_flags(config_from_document({"service": {"vehicle": "*",
+                                                        "field_strength": 50.0},
+                                            "fleet": {"instance_id": "a",
+                                                      "handover_window_s": window_s}}),
+                      shard=True, state_dir=str(tmp_path))
+    service = Service(cfg)
+    forgotten: list[str] = []
+    shard = FleetShard(cfg, link=None, service=service, forget_outputs=forgotten.append)
+    clock = _StubClock()
+    shard.ownership = Ownership("a", window_s, now=clock)
+    service.admit = shard.admits
+    assert shard.admits(vehicle)
+    return shard, service, clock, forgotten
+
+
+def _other_owner(vehicle: str) -> str:
+    """An instance id that out-weighs "a" for ``vehicle``."""
+    return next(i for i in (f"b{k}" for k in range(100))
+                if rendezvous.owner(vehicle, ["a", i]) == i)
+
+
+def test_a_handover_out_leaves_the_newest_record_on_disk_not_the_pipelines(tmp_path) -> None:
+    """Issue 15: the new owner's records published in the handover window were skipped
+    (the pipeline here owned the file) and the pipeline's last persist left its own,
+    older record: the file was one record stale after the handover out."""
+    own_rec, new_owner_rec = (_record(1, "2026-12-18T10:00:00+00:00"),
+                              _record(2, "2026-12-18T10:00:05+00:00"))
+    path = calibration_path(str(tmp_path), "v1")
+    with open(path, "wb") as fh:
+        fh.write(own_rec)
+    shard, service, clock, forgotten = _fleet_shard(tmp_path, "v1", window_s=1.0)
+    assert service.vehicle("v1") is not None  # warm from own_rec
+    assert shard.replica.offer("v1", own_rec) is Offer.KEPT  # its own publication, heard back
+    other = _other_owner("v1")
+    shard.ownership.set_members(["a", other])  # the new owner joins: window starts
+    # the new owner publishes during the window; the pipeline here still owns the file
+    assert shard.replica.offer("v1", new_owner_rec) is Offer.KEPT
+    shard.replica.flush()
+    assert shard.replica.counters["skipped_served"] == 1
+    clock.t += 1.5
+    shard.tick()  # window over: pipeline dropped (persisted), outputs forgotten
+    shard.replica.flush()
+    assert forgotten == ["v1"] and "v1" not in service.vehicles
+    on_disk = json.loads(open(path, "rb").read())
+    assert on_disk["created"] == "2026-12-18T10:00:05+00:00"
+    assert on_disk["offset"] == json.loads(new_owner_rec)["offset"]
+    assert shard.replica.counters["rewritten_after_handover"] == 1
+
+
+def test_a_handover_in_loads_the_record_still_waiting_for_the_writer(tmp_path) -> None:
+    """A record queued for the writer thread when the pipeline is created must be on
+    disk first: once the pipeline exists the writer skips it, and the pipeline would
+    start from the record before it."""
+    old, new = (_record(3, "2026-12-18T10:00:00+00:00"),
+                _record(4, "2026-12-18T10:00:09+00:00"))
+    shard, service, _clock, _ = _fleet_shard(tmp_path, "v2")
+    shard.replica.offer("v2", old)
+    shard.replica.flush()  # on disk: the previous owner's older record
+    shard.replica.offer("v2", new)  # pending: the writer thread is not started here
+    p = service.vehicle("v2")
+    assert p is not None and p.estimator.calibration is not None
+    assert p.estimator.calibration.offset.tolist() == pytest.approx(
+        json.loads(new)["offset"])
+
+
 # --------------------------------------------------------------------------- config
 
 
