@@ -282,12 +282,51 @@ def test_impossible_fleet_values_are_refused(table, key) -> None:
         config_from_document({"service": {"vehicle": "*"}, "fleet": table})
 
 
+def _unit(name: str) -> dict[str, dict[str, str]]:
+    """A systemd unit file as section -> key -> value (a repeated key: last wins, as
+    none of ours repeats one)."""
+    sections: dict[str, dict[str, str]] = {}
+    cur = None
+    for raw in (ROOT / "configs" / name).read_text().splitlines():
+        line = raw.strip()
+        if not line or line.startswith(("#", ";")):
+            continue
+        if line.startswith("[") and line.endswith("]"):
+            cur = sections.setdefault(line[1:-1], {})
+            continue
+        assert cur is not None and "=" in line, f"{name}: not a unit line: {raw!r}"
+        key, value = line.split("=", 1)
+        assert key.strip() not in cur, f"{name}: {key} given twice"
+        cur[key.strip()] = value.strip()
+    return sections
+
+
+#: Keys of the single unit's [Service] that are not hardening (the template differs
+#: there on purpose: command line, state folder, description).
+_NOT_HARDENING = {"ExecStart", "StateDirectory", "WorkingDirectory"}
+
+
+def test_systemd_template_is_notify_with_watchdog_and_the_single_units_hardening() -> None:
+    """configs/magsphere@.service is Type=notify with the single unit's watchdog (the
+    service feeds it, magsphere/sdnotify.py) and every key of its [Service] section
+    (hardening, limits, restart policy) with the same value, except that a fleet
+    instance needs no CAN socket."""
+    single, tmpl = _unit("magsphere.service")["Service"], _unit("magsphere@.service")["Service"]
+    assert tmpl["Type"] == "notify" and tmpl["NotifyAccess"] == "main"
+    assert float(tmpl["WatchdogSec"]) > 0 and tmpl["WatchdogSec"] == single["WatchdogSec"]
+    families = set(single["RestrictAddressFamilies"].split())
+    assert set(tmpl["RestrictAddressFamilies"].split()) == families - {"AF_CAN"}
+    for key, value in single.items():
+        if key in _NOT_HARDENING or key == "RestrictAddressFamilies":
+            continue
+        assert tmpl.get(key) == value, f"magsphere@.service {key}: {tmpl.get(key)!r}, " \
+                                       f"the single unit has {value!r}"
+
+
 def test_systemd_template_runs_sharded_instances() -> None:
     """configs/magsphere@.service: its ExecStart parses as `magsphere run` and gives each
     instance a stable id and its own state folder."""
-    text = (ROOT / "configs" / "magsphere@.service").read_text()
-    svc = dict(line.split("=", 1) for line in text.splitlines()
-               if "=" in line and not line.startswith("#"))
+    svc = _unit("magsphere@.service")["Service"]
     argv = shlex.split(svc["ExecStart"])
     assert argv[0].endswith("/magsphere")
     args = cli.build_parser().parse_args(argv[1:])
