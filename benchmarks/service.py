@@ -20,6 +20,15 @@ c. **fleet**: fleet mode (``--vehicle '*'``), K vehicles at 50 Hz each, the K
    created on their first frames: "join max ms" is the worst latency of that
    phase).
 
+d. **scale-out**: the same fleet workload through one Zenoh router (a Python
+   router child, ``--router-child``; publisher, subscriber and every instance are
+   its clients), against N = 1, 2, 3 ``magsphere run --vehicle '*' --shard``
+   instances (separate processes sharing the vehicles by rendezvous hashing),
+   beside the bare Python echo through the same router, same run: per N the
+   largest K answered completely at p99 < 2 ms, and the CPU per frame summed
+   over the instances. All instances are up (and see each other) before the
+   first frame: the vehicles are assigned once, no handover runs.
+
 Every vehicle starts warm (a calibration record in the state folder, fitted
 offline on the same simulated distortion), so the service runs in the accepted
 state, where it spends its life. Both processes share the machine's cores: the
@@ -27,7 +36,8 @@ benchmark process (Python publisher and subscriber) is part of what is measured
 against, so the achieved send rate is printed too. Targets (issue): p99 < 2 ms,
 >= 20 000 frames/s, >= 200 vehicles at 50 Hz. Nothing is asserted.
 
-Loopback only (tcp/127.0.0.1, ports 17550-17599, multicast scouting off).
+Loopback only (tcp/127.0.0.1, ports 17550-17599 and, for (d), 17700-17779;
+multicast scouting off).
 Run from the repository root: ``python -m benchmarks.service [--quick]``.
 """
 
@@ -74,6 +84,8 @@ SEED = 3
 TARGET_P99_MS = 2.0
 TARGET_FPS = 20_000
 TARGET_VEHICLES = 200
+#: Service CPU per frame over the bare Python echo's at TARGET_VEHICLES (issue 15).
+TARGET_CPU_RATIO = 1.3
 #: Extra arguments of every service child (``--service-config FILE`` adds --config FILE).
 SERVICE_ARGS: list[str] = []
 #: The native echo binary (``--native-echo PATH``, built from benchmarks/native_echo):
@@ -249,19 +261,47 @@ def service_child(tmp: Path, port: int, vehicle: str, encoding: str,
     return _child(tmp / f"service-{port}.log", port, cmd, "magsphere running")
 
 
-def echo_child(tmp: Path, port: int, native: bool = False
+def echo_child(tmp: Path, port: int, native: bool = False, via_router: bool = False
                ) -> contextlib.AbstractContextManager[Child]:
     cmd = ([*NATIVE_ECHO, str(port)] if native
-           else [sys.executable, "-m", "benchmarks.service", "--echo-child", str(port)])
+           else [sys.executable, "-m", "benchmarks.service", "--echo-child", str(port)]
+           + (["--echo-client"] if via_router else []))
     return _child(tmp / f"echo-{port}.log", port, cmd, "echo ready")
 
 
-def run_echo(port: int) -> int:
-    """The baseline child: republish every raw payload unchanged on ``bench/echo``."""
+def router_child(tmp: Path, port: int) -> contextlib.AbstractContextManager[Child]:
+    cmd = [sys.executable, "-m", "benchmarks.service", "--router-child", str(port)]
+    return _child(tmp / f"router-{port}.log", port, cmd, "router ready")
+
+
+def run_router(port: int) -> int:
+    """A Zenoh router on ``port`` (loopback, multicast scouting and gossip off)."""
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
-    with ZenohLink(ZenohSettings(mode="peer", listen=(endpoint(port),))) as link:
+    cfg = {"mode": "router", "listen": {"endpoints": [endpoint(port)]},
+           "connect": {"endpoints": []},
+           "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False},
+                        "delay": 20}}
+    conf = zenoh.Config.from_json5(json.dumps(cfg))
+    if conf.get_json("scouting/multicast/enabled") != "false":
+        raise RuntimeError("router: multicast scouting not off")
+    with zenoh.open(conf):
+        print("router ready", flush=True)
+        while not stop.wait(0.1):
+            pass
+    return 0
+
+
+def run_echo(port: int, as_client: bool = False) -> int:
+    """The baseline child: republish every raw payload unchanged on the vehicle's
+    heading key (listening on ``port``, or a client of the router there)."""
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    settings = (ZenohSettings(mode="client", connect=(endpoint(port),)) if as_client
+                else ZenohSettings(mode="peer", listen=(endpoint(port),)))
+    with ZenohLink(settings) as link:
         pubs: dict[str, object] = {}
 
         def on_raw(key: str, payload: bytes, encoding: str | None, attachment) -> None:
@@ -638,9 +678,108 @@ def bench_fleet(tmp: Path, quick: bool, encoding: str, port0: int,
     return out
 
 
+# ------------------------------------------------------------------ (d) scale-out
+SCALEOUT_PORT_BASE = 17700  # 17700-17779: one router port per run
+SCALEOUT_INSTANCES = (1, 2, 3)
+
+
+@dataclass
+class ScaleoutResult:
+    path: str  # "bare zenoh echo" or "magsphere run --shard"
+    instances: int  # service instances (1 for the echo)
+    vehicles: int
+    sent: int
+    received: int
+    lat_ns: np.ndarray
+    late_s: float
+    #: user + system CPU (s) of the echo or of every instance, ready to stop, summed
+    cpu_s: float
+    #: (instance id, vehicles it published headings for)
+    served: dict[str, int]
+    dropped: dict
+
+
+def shard_instance_child(tmp: Path, router_port: int, index: int, encoding: str
+                         ) -> contextlib.AbstractContextManager[Child]:
+    """``magsphere run --vehicle '*' --shard``, a client of the router, its own state
+    folder (a copy of the warm records) and a fixed instance id."""
+    state = tmp / f"state-{router_port}-{index}"
+    if not state.exists():
+        state.mkdir()
+        for f in (tmp / "state").glob("*.calibration.json"):
+            (state / f.name).write_bytes(f.read_bytes())
+    conf = tmp / f"shard-{router_port}-{index}.toml"
+    conf.write_text(f'[zenoh]\nmode = "client"\nconnect = ["{endpoint(router_port)}"]\n')
+    cmd = [sys.executable, "-m", "magsphere", "run", *SERVICE_ARGS, "--config", str(conf),
+           "--vehicle", "*", "--shard", "--instance-id", f"bench-{index}",
+           "--state-dir", str(state), "--field-strength", str(F_UT), "--encoding", encoding,
+           "--log-level", "INFO"]
+    return _child(tmp / f"shard-{router_port}-{index}.log", router_port, cmd,
+                  "magsphere running")
+
+
+def bench_scaleout(tmp: Path, quick: bool, encoding: str, counts: list[int],
+                   instances: tuple[int, ...] = SCALEOUT_INSTANCES) -> list[ScaleoutResult]:
+    """Per K: the bare echo, then N sharded instances for each N, all through one
+    router child per run (publisher child, this process and the instances its clients)."""
+    duration = 1.5 if quick else 3.0
+    warm, per_vehicle = FLEET_WARM, int(50 * duration)
+    runs = [(k, 0) for k in counts] + [(k, n) for k in counts for n in instances]
+    runs.sort()
+    out = []
+    for r, (n_veh, n_inst) in enumerate(runs):
+        port = SCALEOUT_PORT_BASE + r
+        spec_file = tmp / f"scaleout-{r}.json"
+        result = tmp / f"scaleout-{r}.npz"
+        spec_file.write_text(json.dumps({"port": port, "vehicles": n_veh, "warm": warm,
+                                         "per_vehicle": per_vehicle, "encoding": encoding,
+                                         "out": str(result)}))
+        with contextlib.ExitStack() as stack:
+            stack.enter_context(router_child(tmp, port))
+            if n_inst == 0:
+                children = [stack.enter_context(echo_child(tmp, port, via_router=True))]
+            else:  # one after the other: each joins knowing the ones before it
+                children = [stack.enter_context(shard_instance_child(tmp, port, i, encoding))
+                            for i in range(n_inst)]
+            with client(port, encoding) as c:
+                c.subscribe()
+                if n_inst:
+                    c.link.get_replies("vehicle/veh-0000/mag/calibration", 2.0)  # round trip
+                run_publisher_child(spec_file, 60 + 3 * duration, "scale-out")
+                wait_quiet(c, (warm + per_vehicle) * n_veh)
+                got = list(c.headings)
+            stack.close()  # stops the children: their CPU time and last counters
+            counters = [ch.final_counters() for ch in children]
+        data = np.load(result)
+        sent = data["sent"]
+        lat = []
+        for t_rx, key, payload in got:
+            j = int(key.split("/")[1][4:])
+            i = heading_seq(payload)
+            if warm <= i < warm + per_vehicle:
+                lat.append(t_rx - sent[(i - warm) * n_veh + j])
+        dropped: dict = {}
+        for cnt in counters:
+            for reason, n in (cnt.get("dropped") or {}).items():
+                dropped[reason] = dropped.get(reason, 0) + n
+        served = {f"bench-{i}": _served_count(ch.log_path) for i, ch in enumerate(children)
+                  } if n_inst else {}
+        out.append(ScaleoutResult(
+            "magsphere run --shard" if n_inst else "bare zenoh echo", max(n_inst, 1), n_veh,
+            len(sent), len(lat), np.array(lat, dtype=np.int64), float(data["late"]),
+            float(sum(ch.cpu_s for ch in children)), served, dropped))
+    return out
+
+
+def _served_count(log_path: Path) -> int:
+    """Pipelines an instance created (its share of the vehicles), from its log."""
+    return log_path.read_text(errors="replace").count(": pipeline created")
+
+
 # ------------------------------------------------------------------ report
 def report(lat: list[LatencyResult], thr: list[ThroughputResult], fleet: list[FleetResult],
-           fleet_encoding: str, sustained: list[SustainedResult] | None = None) -> None:
+           fleet_encoding: str, sustained: list[SustainedResult] | None = None,
+           scaleout: list[ScaleoutResult] | None = None) -> None:
     if lat:
         report_latency(lat)
     if thr:
@@ -649,6 +788,59 @@ def report(lat: list[LatencyResult], thr: list[ThroughputResult], fleet: list[Fl
         report_sustained(sustained, fleet_encoding)
     if fleet:
         report_fleet(fleet, fleet_encoding)
+    if scaleout:
+        report_scaleout(scaleout, fleet_encoding)
+
+
+def cpu_ratio_line(fleet: list[FleetResult], vehicles: int = TARGET_VEHICLES) -> str:
+    """The service's CPU per frame over the bare Python echo's at ``vehicles`` (c)."""
+    def per_frame(path: str) -> float:
+        for r in fleet:
+            if r.path == path and r.vehicles == vehicles:
+                return 1e6 * r.counters.get("cpu_s", float("nan")) / (
+                    r.sent + FLEET_WARM * r.vehicles)
+        return float("nan")
+
+    svc, echo = per_frame("magsphere run"), per_frame("bare zenoh echo")
+    ratio = svc / echo if echo > 0 else float("nan")
+    verdict = ("met" if ratio <= TARGET_CPU_RATIO else "NOT met") if ratio == ratio else "n/a"
+    return (f"CPU per frame at {vehicles} vehicles, service / bare Python echo (same run): "
+            f"{fmt(svc)} / {fmt(echo)} µs = **{fmt(ratio)}x** (target <= "
+            f"{TARGET_CPU_RATIO:g}x: {verdict})")
+
+
+def report_scaleout(res: list[ScaleoutResult], encoding: str) -> None:
+    print(f"### (d) scale-out: N sharded instances through one router, K vehicles at 50 Hz "
+          f"({encoding})\n")
+    rows = []
+    best: dict[tuple[str, int], int] = {}
+    for r in res:
+        frac = r.received / r.sent if r.sent else float("nan")
+        p99 = ms(r.lat_ns, 99)
+        rows.append([r.path, r.instances, r.vehicles, r.sent, r.received, f"{frac:.4f}",
+                     fmt(ms(r.lat_ns, 50)), fmt(p99),
+                     fmt(float(r.lat_ns.max()) / 1e6 if len(r.lat_ns) else float("nan")),
+                     fmt(r.late_s * 1e3),
+                     fmt(1e6 * r.cpu_s / (r.sent + FLEET_WARM * r.vehicles)),
+                     " / ".join(str(n) for n in r.served.values()) or "-",
+                     r.dropped or ("-" if r.path.startswith("bare") else "none")])
+        if frac >= 0.999 and p99 < TARGET_P99_MS:
+            k = (r.path, r.instances)
+            best[k] = max(best.get(k, 0), r.vehicles)
+    print(table(["path", "instances", "vehicles", "frames sent", "headings received",
+                 "received fraction", "p50 ms", "p99 ms", "max ms", "publisher late max ms",
+                 "CPU µs/frame (all instances)", "vehicles per instance", "dropped"], rows))
+    counts = sorted({r.vehicles for r in res})
+    print(f"\nVehicles served (every frame answered, p99 < {TARGET_P99_MS:g} ms), largest K "
+          f"of {counts} tried:\n")
+    summary = [["bare zenoh echo (via router)", best.get(("bare zenoh echo", 1), "none")]]
+    for n in sorted({r.instances for r in res if not r.path.startswith("bare")}):
+        summary.append([f"magsphere x{n}", best.get(("magsphere run --shard", n), "none")])
+    print(table(["path", "vehicles at p99 < 2 ms"], summary))
+    print(f"\nEvery process (router, publisher child, instances, this subscriber) shares "
+          f"the machine's {os.cpu_count()} cores: past them more instances add no CPU, "
+          "only routing and hand-offs. Each instance receives every frame (wildcard "
+          "subscription) and drops the others' vehicles in its `accept` filter.\n")
 
 
 def report_latency(lat: list[LatencyResult]) -> None:
@@ -754,6 +946,7 @@ def report_fleet(fleet: list[FleetResult], fleet_encoding: str) -> None:
           f"{TARGET_P99_MS:g} ms): {'met' if ok >= TARGET_VEHICLES else 'NOT met'} "
           f"(largest K meeting it: {ok or 'none'}; largest K with every frame answered "
           f"and none dropped, at any latency: {served or 'none'})")
+    print("\n" + cpu_ratio_line(fleet) + "\n")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -768,19 +961,26 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rates", type=float, nargs="*", default=None,
                         help="paced rates for (b2) (default 10000 20000 25000 30000; "
                              "--quick 10000 20000)")
-    parser.add_argument("--only", choices=("latency", "throughput", "sustained", "fleet"),
+    parser.add_argument("--scaleout-vehicles", type=int, nargs="*", default=None,
+                        help="fleet sizes for (d) (default 50 100 200 300; --quick 50 150)")
+    parser.add_argument("--only", choices=("latency", "throughput", "sustained", "fleet",
+                                           "scaleout"),
                         nargs="*",
-                        default=None, help="run only these parts (default: all three)")
+                        default=None, help="run only these parts (default: all)")
     parser.add_argument("--service-config", metavar="FILE", default=None,
                         help="a service TOML passed to every service child (A/B runs)")
     parser.add_argument("--native-echo", metavar="PATH", default=None,
                         help="the native echo binary (cargo build --release --manifest-path "
                              "benchmarks/native_echo/Cargo.toml): a third path in (c)")
     parser.add_argument("--echo-child", type=int, default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--echo-client", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--router-child", type=int, default=None, help=argparse.SUPPRESS)
     parser.add_argument("--publisher-child", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.echo_child is not None:
-        return run_echo(args.echo_child)
+        return run_echo(args.echo_child, as_client=args.echo_client)
+    if args.router_child is not None:
+        return run_router(args.router_child)
     if args.publisher_child is not None:
         return run_publisher(args.publisher_child)
     encodings = ["json", "binary"] if args.encoding == "both" else [args.encoding]
@@ -807,9 +1007,11 @@ def main(argv: list[str] | None = None) -> int:
         tmp = Path(d)
         state = tmp / "state"
         state.mkdir()
-        for v in ["bench"] + [f"veh-{j:04d}" for j in range(max(counts))]:
+        scale_counts = args.scaleout_vehicles or ([50, 150] if args.quick
+                                                  else [50, 100, 200, 300])
+        for v in ["bench"] + [f"veh-{j:04d}" for j in range(max(counts + scale_counts))]:
             save_calibration(str(state / f"{v}.calibration.json"), cal)
-        parts = set(args.only or ("latency", "throughput", "sustained", "fleet"))
+        parts = set(args.only or ("latency", "throughput", "sustained", "fleet", "scaleout"))
         lat = bench_latency(tmp, args.quick, encodings) if "latency" in parts else []
         thr = (bench_throughput(tmp, args.quick, encodings, PORT_BASE + 10)
                if "throughput" in parts else [])
@@ -819,7 +1021,9 @@ def main(argv: list[str] | None = None) -> int:
                                      rates) if "sustained" in parts else [])
         fleet = (bench_fleet(tmp, args.quick, args.fleet_encoding, PORT_BASE + 20, counts)
                  if "fleet" in parts else [])
-    report(lat, thr, fleet, args.fleet_encoding, sustained)
+        scaleout = (bench_scaleout(tmp, args.quick, args.fleet_encoding, scale_counts)
+                    if "scaleout" in parts else [])
+    report(lat, thr, fleet, args.fleet_encoding, sustained, scaleout)
     return 0
 
 
