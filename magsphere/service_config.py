@@ -347,11 +347,20 @@ class FleetSection:
     #: How long (s) a starting instance waits for the live set and the records of the
     #: others before it serves.
     join_timeout_s: float = 2.0
+    #: Key prefix of a Zenoh router storage that holds the records besides the
+    #: instances' state folders ("" = none; docs/service.md, "Router storage"):
+    #: each instance puts the records of the vehicles it serves on
+    #: ``<storage_key>/<vehicle>`` and a joining instance gets ``<storage_key>/*``
+    #: first, so the records outlive every instance (a whole fleet restarted on
+    #: empty state folders starts warm). The storage's key_expr must cover
+    #: ``<storage_key>/**``.
+    storage_key: str = ""
 
     def __post_init__(self) -> None:
         if self.instance_id and any(c in self.instance_id for c in "/*$?# "):
             raise ConfigError(f"fleet.instance_id: not a usable key chunk: {self.instance_id!r}")
-        for name in ("instances_key", "records_key"):
+        names = ("instances_key", "records_key") + (("storage_key",) if self.storage_key else ())
+        for name in names:
             v = getattr(self, name)
             if not v or v.startswith("/") or v.endswith("/") or any(c in v for c in "*$?# "):
                 raise ConfigError(f"fleet.{name}: not a usable key prefix: {v!r}")

@@ -35,7 +35,7 @@ from collections.abc import Callable
 
 from magsphere import vehicle_id
 from magsphere.ownership import Ownership
-from magsphere.replica import RecordReplica
+from magsphere.replica import ENCODING_JSON, RecordReplica
 from magsphere.service import Service
 from magsphere.service_config import ServiceConfig
 from magsphere.transport.zenoh_io import ZenohLink, key_for, vehicle_from_key
@@ -80,6 +80,9 @@ class FleetShard:
         self._token_key = f"{prefix}/{self.instance}"
         self._watch_key = f"{prefix}/*"
         self._records_key = self.fleet.records_key
+        self._storage_key = self.fleet.storage_key
+        self.stored = 0  # records put to the storage
+        self._store_pubs: dict[str, object] = {}  # vehicle -> its storage publisher
 
     # ---------------------------------------------------------- membership
     def _instance_of(self, key: str) -> str | None:
@@ -117,6 +120,13 @@ class FleetShard:
             if vehicle_id.is_valid(vid):
                 fetched += 1
                 self.replica.offer(vid, payload)
+        stored = 0
+        if self._storage_key:  # the router storage: records that outlive every instance
+            for key, payload, _enc in self.link.get(f"{self._storage_key}/*", timeout):
+                vid = key[len(self._storage_key) + 1:]
+                if vehicle_id.is_valid(vid):
+                    stored += 1
+                    self.replica.offer(vid, payload)
         self.replica.flush()  # on disk before any pipeline loads it
         self.replica.start()
         self.link.queryable_many(f"{self._records_key}/*",
@@ -124,8 +134,9 @@ class FleetShard:
         self.service.housekeeping.append(self.tick)
         self.join_s = time.monotonic() - t0
         log.info("fleet: instance %s joining %d other instance(s); %d records fetched, %d "
-                 "vehicles on record, in %.0f ms", self.instance, len(self._live), fetched,
-                 len(self.replica.vehicles()), self.join_s * 1e3)
+                 "from the storage, %d vehicles on record, in %.0f ms", self.instance,
+                 len(self._live), fetched, stored, len(self.replica.vehicles()),
+                 self.join_s * 1e3)
 
     def announce(self) -> None:
         """Declare this instance's liveliness token (once subscribed)."""
@@ -136,6 +147,18 @@ class FleetShard:
         vid = vehicle_from_key(key, self.cfg.zenoh.keys.calibration)
         if vid is not None and vehicle_id.is_valid(vid):
             self.replica.offer(vid, payload)
+
+    def store(self, vehicle: str, payload: bytes) -> None:
+        """A record this instance published for ``vehicle``: to the router storage too
+        (processing thread; a put does not wait for the storage)."""
+        if not self._storage_key:
+            return
+        pub = self._store_pubs.get(vehicle)
+        if pub is None:  # reliable, blocking: a record must not be dropped under a burst
+            pub = self._store_pubs[vehicle] = self.link.publisher(
+                f"{self._storage_key}/{vehicle}", ENCODING_JSON, reliable_block=True)
+        pub.put(payload)
+        self.stored += 1
 
     # --------------------------------------------------------------- frames
     def accept(self, template: str) -> Callable[[str], bool]:
@@ -172,6 +195,9 @@ class FleetShard:
             try:
                 self.service.forget(vid)
                 self._forget_outputs(vid)
+                pub = self._store_pubs.pop(vid, None)
+                if pub is not None:
+                    pub.undeclare()
                 # after the pipeline's last persist: the new owner's newer records,
                 # skipped while the pipeline owned the file, replace its own
                 self.replica.handed_out(vid)
@@ -187,7 +213,7 @@ class FleetShard:
         if cached is not None and now - cached[0] < STATUS_REUSE_S:
             return cached[1]
         d = {"instance": self.instance, **self.ownership.status(),
-             "records": len(self.replica.vehicles()),
+             "records": len(self.replica.vehicles()), "stored": self.stored,
              "replica": dict(self.replica.counters)}
         self._status = (now, d)
         return d

@@ -174,6 +174,8 @@ class ZenohFrontend:
         with self._lock:
             self._records[vehicle] = payload
         self._pub(vehicle, "calibration", self.keys.calibration, wire.ENCODING_JSON).put(payload)
+        if self.shard is not None:
+            self.shard.store(vehicle, payload)
 
     def status(self, vehicle: str, status: dict) -> None:
         # sessions gone and back; the link's counters (callback errors, keys declared...)
