@@ -122,7 +122,8 @@ def main(args: argparse.Namespace) -> int:
         if cfg.service.vehicle != "*":
             # Warm start now, not on the first frame: the persisted calibration is
             # published and answers gets from the start.
-            service.vehicle(cfg.service.vehicle)
+            with service.processing:  # frames may be processed on Zenoh's threads already
+                service.vehicle(cfg.service.vehicle)
         log.info("magsphere running: vehicle %s, transport %s, state in %s",
                  cfg.service.vehicle, transport, cfg.service.state_dir)
         notify.ready(f"serving {cfg.service.vehicle}")

@@ -17,13 +17,14 @@ persisted and the sessions are closed.
 from __future__ import annotations
 
 import collections
+import contextlib
 import logging
 import math
 import queue
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from typing import Any, NamedTuple, Protocol
 
 import numpy as np
@@ -74,6 +75,10 @@ class Frame(NamedTuple):
     payload: Any
     encoding: str | None = None
     received_ns: int = 0
+
+
+#: Put on the queue by Service.offer to wake the processing loop (no frame).
+_WAKE = Frame("wake", "", None)
 
 
 class Sink(Protocol):
@@ -139,6 +144,14 @@ class Service:
         #: When set, a pipeline is created only for the vehicles it admits (a sharded
         #: fleet: not for a vehicle just handed over whose frames were still queued).
         self.admit: Callable[[str], bool] | None = None
+        #: Held by whichever thread processes frames (the processing loop, or a
+        #: transport thread in offer()): the vehicles, pipelines and sinks see one
+        #: thread at a time.
+        self.processing = threading.Lock()
+        # set while the processing loop waits for `processing`: offer() then queues,
+        # so transport threads taking the lock frame after frame cannot starve the
+        # loop's housekeeping (handovers, status, the systemd watchdog)
+        self._loop_waiting = False
 
     # -------------------------------------------------------------- intake
     def submit(self, frame: Frame) -> None:
@@ -153,6 +166,33 @@ class Service:
                     break
                 self.dropped["queue_full"] += 1
             q.put_nowait(frame)
+
+    def offer(self, frame: Frame) -> None:
+        """Thread-safe: process ``frame`` on the calling (transport) thread when no
+        frame is queued and none is being processed, else queue it (submit).
+
+        Nothing older can be overtaken: a frame is processed here only while the
+        queue is empty, and the processing loop holds :attr:`processing` while it
+        works through what it took. Once the service stops, frames are only queued.
+        """
+        lock = self.processing
+        if (self.queue.empty() and not self._loop_waiting and not self.stop_event.is_set()
+                and lock.acquire(False)):
+            try:
+                if self.queue.empty():
+                    with self._lock:
+                        self.counters["received"] += 1
+                        self.counters["processed_in_callback"] += 1
+                    release_at = self._release_at
+                    self.process(frame)
+                    if self._release_at < release_at:
+                        # a raw sample now waits for its accelerometer sample: the
+                        # processing loop, asleep with an older timeout, must wake for it
+                        self.queue.put_nowait(_WAKE)
+                    return
+            finally:
+                lock.release()
+        self.submit(frame)
 
     def drop(self, reason: str, detail: str = "") -> None:
         """Count a frame dropped before it reached the queue (transport-level)."""
@@ -425,8 +465,18 @@ class Service:
         Starts the estimator thread when ``service.estimator_thread`` is on and no
         Rerun view reads the estimators (``[viz]``: they then run inline).
         """
+        lock = self.processing
+
+        @contextlib.contextmanager
+        def processing() -> Iterator[None]:
+            self._loop_waiting = True
+            with lock:
+                self._loop_waiting = False
+                yield
+
         if self.cfg.service.estimator_thread and not self.cfg.viz.enabled:
-            self.start_estimator_thread()
+            with processing():
+                self.start_estimator_thread()
         clock = self.clock
         deadline = None if duration_s is None else clock() + duration_s
         while not self.stop_event.is_set():
@@ -436,24 +486,30 @@ class Service:
             if self._release_at < math.inf:
                 timeout = min(timeout, max(0.0, self._release_at - clock()))
             if self.estimator_thread is not None and self.queue.empty():
-                self.estimator_thread.flush()  # out of frames: the estimators catch up
+                with processing():
+                    self.estimator_thread.flush()  # out of frames: the estimators catch up
             try:
                 f = self.queue.get(timeout=timeout)
             except queue.Empty:
+                with processing():
+                    self.release_due()
+                    self.periodic()
+                continue
+            with processing():
+                if f is not _WAKE:
+                    self.process(f)
+                # drain what is there without blocking, then housekeeping
+                for _ in range(1000):
+                    try:
+                        f = self.queue.get_nowait()
+                    except queue.Empty:
+                        break
+                    if f is not _WAKE:
+                        self.process(f)
                 self.release_due()
                 self.periodic()
-                continue
-            self.process(f)
-            # drain what is there without blocking, then housekeeping
-            for _ in range(1000):
-                try:
-                    f = self.queue.get_nowait()
-                except queue.Empty:
-                    break
-                self.process(f)
-            self.release_due()
-            self.periodic()
-        self.shutdown()
+        with processing():
+            self.shutdown()
 
     def shutdown(self) -> None:
         """Use the raw samples still held, then persist every vehicle's calibration."""

@@ -82,6 +82,12 @@ class ServiceSection:
     #: Most raw samples waiting for the estimator thread; beyond it a sample is still
     #: answered but not used for estimation (counted: ``estimator_behind``). >= 1.
     estimator_backlog: int = 50_000
+    #: Zenoh: process a frame on the transport thread that received it when nothing
+    #: is queued or being processed (no hand-off to the processing thread: its wake-up
+    #: and the interpreter lock's hand-over cost more than the frame's own work);
+    #: otherwise it is queued as before (queue_size, oldest dropped when full).
+    #: Measured: docs/benchmarks.md, "Service CPU per frame".
+    process_in_callback: bool = True
 
     def __post_init__(self) -> None:
         why = None if self.vehicle == "*" else vehicle_id.problem(self.vehicle)

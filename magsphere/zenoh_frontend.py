@@ -92,7 +92,9 @@ class ZenohFrontend:
                  [key_for(t, vid) for _, t in streams])
 
     def _on_frame(self, kind: str, template: str):
-        submit, drop, clock_ns = self.service.submit, self.service.drop, self.service.clock_ns
+        submit = (self.service.offer if self.cfg.service.process_in_callback
+                  else self.service.submit)
+        drop, clock_ns = self.service.drop, self.service.clock_ns
         fleet, vehicle = self.fleet, self.cfg.service.vehicle
         vehicles: dict[str, str | None] = {}  # fleet: key -> vehicle id (no regex per frame)
         limit = 4 * self.cfg.service.max_vehicles
