@@ -86,8 +86,9 @@ class ServiceSection:
     #: is queued or being processed (no hand-off to the processing thread: its wake-up
     #: and the interpreter lock's hand-over cost more than the frame's own work);
     #: otherwise it is queued as before (queue_size, oldest dropped when full).
-    #: Measured: docs/benchmarks.md, "Service CPU per frame".
-    process_in_callback: bool = True
+    #: Off by default: measured no cheaper per frame here (docs/benchmarks.md,
+    #: "Service CPU per frame"); kept for A/B runs on other machines.
+    process_in_callback: bool = False
 
     def __post_init__(self) -> None:
         why = None if self.vehicle == "*" else vehicle_id.problem(self.vehicle)
