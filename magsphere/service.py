@@ -17,19 +17,19 @@ persisted and the sessions are closed.
 from __future__ import annotations
 
 import collections
-import contextlib
 import logging
 import math
 import queue
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable
 from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 
 from magsphere.estimator_thread import EstimatorThread
+from magsphere.frame_queue import FrameQueue, payload_bytes
 from magsphere.online.types import (
     AccelSample,
     Calibration,
@@ -77,10 +77,6 @@ class Frame(NamedTuple):
     received_ns: int = 0
 
 
-#: Put on the queue by Service.offer to wake the processing loop (no frame).
-_WAKE = Frame("wake", "", None)
-
-
 class Sink(Protocol):
     """Where outputs go (Zenoh publishers, CAN frames, tests)."""
 
@@ -110,10 +106,12 @@ class Service:
         #: Why no true heading is published (None when one is): see declination_and_reason.
         self.true_heading_reason: str | None = None
         self.vehicles: dict[str, VehiclePipeline] = {}
-        # SimpleQueue (C, no Condition objects: a put/get pair costs 0.1 us, not 1.3 us);
-        # the bound is kept by submit().
-        self.queue: queue.SimpleQueue[Frame] = queue.SimpleQueue()
-        self._queue_size = cfg.service.queue_size
+        # bounded in frames and in payload bytes (magsphere/frame_queue.py)
+        self.queue: FrameQueue[Frame] = FrameQueue(cfg.service.queue_size,
+                                                   cfg.service.queue_max_bytes)
+        #: Largest payload (bytes) queued; a larger one is dropped in submit, on the
+        #: transport thread, as bad_KIND_frame:too_large (the decoders' own limit).
+        self.max_frame_bytes = min(wire.MAX_PAYLOAD, cfg.service.queue_max_bytes)
         self.counters: Counter[str] = Counter()
         self.dropped: Counter[str] = Counter()
         self._lock = threading.Lock()
@@ -129,6 +127,10 @@ class Service:
         self._holding: dict[str, VehiclePipeline] = {}
         self._release_at = math.inf
         self._t_start = clock()
+        # rate_hz: frames received over the last status interval (periodic() marks
+        # the start of each: monotonic s, received then); None before the first ends
+        self._rate_mark = (self._t_start, 0)
+        self._rate_hz: float | None = None
         self.stop_event = threading.Event()
         #: Called from the processing loop at least every 50 ms (run.py: the systemd
         #: watchdog, magsphere.sdnotify): a stuck loop stops calling it.
@@ -144,55 +146,52 @@ class Service:
         #: When set, a pipeline is created only for the vehicles it admits (a sharded
         #: fleet: not for a vehicle just handed over whose frames were still queued).
         self.admit: Callable[[str], bool] | None = None
-        #: Held by whichever thread processes frames (the processing loop, or a
-        #: transport thread in offer()): the vehicles, pipelines and sinks see one
-        #: thread at a time.
-        self.processing = threading.Lock()
-        # set while the processing loop waits for `processing`: offer() then queues,
-        # so transport threads taking the lock frame after frame cannot starve the
-        # loop's housekeeping (handovers, status, the systemd watchdog)
-        self._loop_waiting = False
+        # fleet slots: the arrival (monotonic s) of each served vehicle's last frame
+        # (vehicle_idle_s, vehicle_evict_idle_s), and the new-vehicle token bucket of
+        # submit (new_vehicles_per_s): tokens, last refill, ids admitted not yet created
+        self._fleet = svc.vehicle == "*"
+        self._last_frame: dict[str, float] = {}
+        self._new_rate = svc.new_vehicles_per_s
+        self._new_tokens = svc.new_vehicles_per_s
+        self._new_t = clock()
+        self._admitted: set[str] = set()
+        #: Called with a vehicle's id when its slot expired or was evicted (its
+        #: pipeline is gone): the frontends drop its publishers and answers.
+        self.vehicle_dropped: list[Callable[[str], None]] = []
 
     # -------------------------------------------------------------- intake
     def submit(self, frame: Frame) -> None:
-        """Thread-safe: queue a frame; when full, drop the oldest (counted)."""
-        q = self.queue
-        with self._lock:
+        """Thread-safe: queue a frame; when full (in frames or bytes), drop the
+        oldest (counted as queue_full). A payload over max_frame_bytes is counted
+        (bad_KIND_frame:too_large) and dropped here: it never takes queue memory."""
+        payload = frame.payload
+        size = len(payload) if type(payload) is bytes else payload_bytes(payload)
+        if size > self.max_frame_bytes:
+            self.drop(f"bad_{frame.kind}_frame:{wire.WireReason.TOO_LARGE.value}")
+            return
+        vid = frame.vehicle
+        if self._fleet and vid not in self.vehicles and vid not in self._admitted and (
+                not self._admit_new(vid)):
+            self.drop("new_vehicle_rate")
+            return
+        with self._lock:  # also serialises the queue's producers
             self.counters["received"] += 1
-            while q.qsize() >= self._queue_size:
-                try:
-                    q.get_nowait()
-                except queue.Empty:  # the main thread took it meanwhile
-                    break
-                self.dropped["queue_full"] += 1
-            q.put_nowait(frame)
+            n = self.queue.put(frame, size)
+            if n:
+                self.dropped["queue_full"] += n
 
-    def offer(self, frame: Frame) -> None:
-        """Thread-safe: process ``frame`` on the calling (transport) thread when no
-        frame is queued and none is being processed, else queue it (submit).
-
-        Nothing older can be overtaken: a frame is processed here only while the
-        queue is empty, and the processing loop holds :attr:`processing` while it
-        works through what it took. Once the service stops, frames are only queued.
-        """
-        lock = self.processing
-        if (self.queue.empty() and not self._loop_waiting and not self.stop_event.is_set()
-                and lock.acquire(False)):
-            try:
-                if self.queue.empty():
-                    with self._lock:
-                        self.counters["received"] += 1
-                        self.counters["processed_in_callback"] += 1
-                    release_at = self._release_at
-                    self.process(frame)
-                    if self._release_at < release_at:
-                        # a raw sample now waits for its accelerometer sample: the
-                        # processing loop, asleep with an older timeout, must wake for it
-                        self.queue.put_nowait(_WAKE)
-                    return
-            finally:
-                lock.release()
-        self.submit(frame)
+    def _admit_new(self, vid: str) -> bool:
+        """The new-vehicle token bucket (new_vehicles_per_s, one second's worth)."""
+        with self._lock:
+            now = self.clock()
+            rate = self._new_rate
+            self._new_tokens = min(rate, self._new_tokens + (now - self._new_t) * rate)
+            self._new_t = now
+            if self._new_tokens < 1.0:
+                return False
+            self._new_tokens -= 1.0
+            self._admitted.add(vid)
+            return True
 
     def drop(self, reason: str, detail: str = "") -> None:
         """Count a frame dropped before it reached the queue (transport-level)."""
@@ -213,9 +212,11 @@ class Service:
         p = self.vehicles.get(vehicle_id)
         if p is not None:
             return p
-        if len(self.vehicles) >= self.cfg.service.max_vehicles or (
-                self.admit is not None and not self.admit(vehicle_id)):
+        if self.admit is not None and not self.admit(vehicle_id):
             return None
+        if len(self.vehicles) >= self.cfg.service.max_vehicles and not self._evict_idlest():
+            return None
+        self._admitted.discard(vehicle_id)
         svc = self.cfg.service
         settings = VehicleSettings(
             vehicle=vehicle_id, state_dir=svc.state_dir or None,
@@ -240,13 +241,45 @@ class Service:
         are answered, its calibration persisted and its pipeline dropped; a later
         frame creates it anew, from the state folder. False if it had none."""
         p = self.vehicles.pop(vehicle_id, None)
+        self._last_frame.pop(vehicle_id, None)
         if self._holding.pop(vehicle_id, None) is not None and p is not None:
             self._answer_all(vehicle_id, p, p.release_due(math.inf))
         if p is None:
             return False
-        p.persist_if_due()
+        if not p.persist_final():
+            self.counters["calibrations_lost"] += 1
         log.info("vehicle %s: pipeline dropped", vehicle_id)
         return True
+
+    def _drop_slot(self, vehicle_id: str, counter: str) -> None:
+        """Free an idle vehicle's slot (expired or evicted): forget it, tell the frontends."""
+        self.forget(vehicle_id)
+        self.counters[counter] += 1
+        for fn in self.vehicle_dropped:
+            _safe(fn, vehicle_id)
+
+    def _evict_idlest(self) -> bool:
+        """max_vehicles are served: free the slot of the vehicle idle longest if it has
+        had no frame for vehicle_evict_idle_s; True when a slot was freed."""
+        if not self._last_frame:
+            return False
+        vid, t = min(self._last_frame.items(), key=lambda kv: kv[1])
+        if self.clock() - t < self.cfg.service.vehicle_evict_idle_s:
+            return False
+        self._drop_slot(vid, "vehicles_evicted")
+        return True
+
+    def expire_idle(self, now: float) -> int:
+        """Drop the vehicles with no frame for vehicle_idle_s (0: never); how many."""
+        idle_s = self.cfg.service.vehicle_idle_s
+        if not idle_s or not self._fleet:
+            return 0
+        gone = [v for v, t in self._last_frame.items() if now - t >= idle_s]
+        for vid in gone:
+            self._drop_slot(vid, "vehicles_expired")
+        if gone:
+            log.info("%d idle vehicle(s) dropped (no frame for %.0f s)", len(gone), idle_s)
+        return len(gone)
 
     def process(self, f: Frame) -> HeadingOutput | None:
         """Handle one frame; bad frames are counted and dropped, never raised.
@@ -270,6 +303,7 @@ class Service:
                               self.admit(f.vehicle) else "too_many_vehicles")
                 return None
             arrived = f.received_ns * 1e-9 if f.received_ns else self.clock()
+            self._last_frame[f.vehicle] = arrived
             out = self._route(p, f.vehicle, sample, arrived)
             if out is not None and f.received_ns:
                 self._latency_ns[self._latency_n % LATENCY_WINDOW] = (
@@ -292,9 +326,12 @@ class Service:
             if type(got) is HeadingOutput:  # answered as it arrived (the common case)
                 self._publish(vehicle, p, got)
                 return got
+            if type(got) is list:  # its ahead guard decided (magsphere/ahead_guard.py)
+                self._hold_for(vehicle, p)
+                self._answer_all(vehicle, p, got)
+                return None
             if got is None or got.waited:  # it was held: release_due asks it from now on
-                self._holding.setdefault(vehicle, p)
-                self._release_at = min(self._release_at, p.aligner.next_deadline)
+                self._hold_for(vehicle, p)
             if got is not None:  # refused now, or the oldest held one (too many wait)
                 self._answer_all(vehicle, p, (got,))
             return None
@@ -304,8 +341,15 @@ class Service:
                 self._answer_all(vehicle, p, answers)
         elif isinstance(s, GyroSample):
             p.take_gyro(s)
+        if p.ahead_deadline < self._release_at:  # its ahead guard holds it
+            self._hold_for(vehicle, p)
         self.counters["used"] += 1
         return None
+
+    def _hold_for(self, vehicle: str, p: VehiclePipeline) -> None:
+        """The vehicle holds samples: release_due asks it from now on."""
+        self._holding.setdefault(vehicle, p)
+        self._release_at = min(self._release_at, p.next_deadline)
 
     def _answer_all(self, vehicle: str, p: VehiclePipeline,
                     answers: Iterable[MagAnswer]) -> None:
@@ -339,7 +383,7 @@ class Service:
         nxt = math.inf
         for vehicle, p in self._holding.items():
             self._answer_all(vehicle, p, p.release_due(now))
-            nxt = min(nxt, p.aligner.next_deadline)
+            nxt = min(nxt, p.next_deadline)
         self._release_at = nxt
 
     def _announce(self, vehicle: str, p: VehiclePipeline) -> None:
@@ -369,14 +413,25 @@ class Service:
             "vehicles": len(self.vehicles),
             "received": received,
             "used": self.counters["used"],
+            # vehicles whose calibration could not be persisted when they were dropped
+            # (vehicle_idle_s) or at shutdown: each one logged as lost
+            "calibrations_lost": self.counters["calibrations_lost"],
+            # fleet slots freed: no frame for vehicle_idle_s, or taken by a new vehicle
+            # when max_vehicles were served (vehicle_evict_idle_s)
+            "vehicles_expired": self.counters["vehicles_expired"],
+            "vehicles_evicted": self.counters["vehicles_evicted"],
             "dropped": dropped,
             "dropped_total": sum(dropped.values()),
             "queue_depth": self.queue.qsize(),
+            "queue_bytes": self.queue.nbytes,
             # raw samples that waited for their accelerometer sample (reorder_window_s),
             # those whose wait ran out, those used early (too many held), and those
             # waiting now
             **{k: totals[k] for k in _ALIGNMENT_KEYS},
-            "rate_hz": received / up if up > 0 else 0.0,
+            # frames/s received over the last status interval (a current rate: 0 one
+            # interval after the streams stop), since start before the first ends
+            "rate_hz": self._rate_hz if self._rate_hz is not None else (
+                received / up if up > 0 else 0.0),
             "true_heading_reason": self.true_heading_reason,
             # raw samples answered but not used for estimation (the estimator thread's
             # backlog was full), and those waiting for it now
@@ -427,6 +482,9 @@ class Service:
         now = self.clock()
         if now - self._last_status >= self.cfg.service.status_period_s:
             self._last_status = now
+            self._mark_rate(now)
+            self.expire_idle(now)
+            self._admitted.clear()  # ids admitted whose frames never made a pipeline
             pending = set(self._status_round)  # left over from the last round (rare)
             self._status_round.extend(v for v in self.vehicles if v not in pending)
             total = self.status()
@@ -448,6 +506,15 @@ class Service:
             if self.clock() >= deadline:
                 break
 
+    def _mark_rate(self, now: float) -> None:
+        """End a status interval: rate_hz becomes the frames received per second in it."""
+        with self._lock:
+            received = self.counters["received"]
+        t0, n0 = self._rate_mark
+        if now > t0:
+            self._rate_hz = (received - n0) / (now - t0)
+        self._rate_mark = (now, received)
+
     def start_estimator_thread(self) -> EstimatorThread:
         """Run the estimators' updates on their own thread from now on (see
         magsphere/estimator_thread.py); the headings no longer wait for a fit."""
@@ -465,18 +532,8 @@ class Service:
         Starts the estimator thread when ``service.estimator_thread`` is on and no
         Rerun view reads the estimators (``[viz]``: they then run inline).
         """
-        lock = self.processing
-
-        @contextlib.contextmanager
-        def processing() -> Iterator[None]:
-            self._loop_waiting = True
-            with lock:
-                self._loop_waiting = False
-                yield
-
         if self.cfg.service.estimator_thread and not self.cfg.viz.enabled:
-            with processing():
-                self.start_estimator_thread()
+            self.start_estimator_thread()
         clock = self.clock
         deadline = None if duration_s is None else clock() + duration_s
         while not self.stop_event.is_set():
@@ -486,30 +543,24 @@ class Service:
             if self._release_at < math.inf:
                 timeout = min(timeout, max(0.0, self._release_at - clock()))
             if self.estimator_thread is not None and self.queue.empty():
-                with processing():
-                    self.estimator_thread.flush()  # out of frames: the estimators catch up
+                self.estimator_thread.flush()  # out of frames: the estimators catch up
             try:
                 f = self.queue.get(timeout=timeout)
             except queue.Empty:
-                with processing():
-                    self.release_due()
-                    self.periodic()
-                continue
-            with processing():
-                if f is not _WAKE:
-                    self.process(f)
-                # drain what is there without blocking, then housekeeping
-                for _ in range(1000):
-                    try:
-                        f = self.queue.get_nowait()
-                    except queue.Empty:
-                        break
-                    if f is not _WAKE:
-                        self.process(f)
                 self.release_due()
                 self.periodic()
-        with processing():
-            self.shutdown()
+                continue
+            self.process(f)
+            # drain what is there without blocking, then housekeeping
+            for _ in range(1000):
+                try:
+                    f = self.queue.get_nowait()
+                except queue.Empty:
+                    break
+                self.process(f)
+            self.release_due()
+            self.periodic()
+        self.shutdown()
 
     def shutdown(self) -> None:
         """Use the raw samples still held, then persist every vehicle's calibration."""
@@ -518,8 +569,9 @@ class Service:
             self.estimator_thread.stop()  # the samples it still holds are estimated first
         for p in self.vehicles.values():
             p.hand_over_imu()
-        for p in self.vehicles.values():
-            p.persist_if_due()
+        for p in self.vehicles.values():  # a calibration waiting for a retry: tried now
+            if not p.persist_final():
+                self.counters["calibrations_lost"] += 1
 
 
 def _safe(fn, *args) -> None:

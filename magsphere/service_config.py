@@ -26,6 +26,8 @@ from magsphere.online.heading_filter import HeadingFilterConfig
 from magsphere.settings import estimator_config_from_table, unknown_key
 
 ENCODINGS = ("json", "binary")
+#: Smallest service.queue_max_bytes: one frame of the largest payload decoded (wire.MAX_PAYLOAD).
+QUEUE_MIN_BYTES = 64 * 1024
 TRANSPORTS = ("zenoh", "can")
 
 
@@ -61,8 +63,29 @@ class ServiceSection:
     #: Bound of the queue between the transport threads and the estimator; when it
     #: is full the oldest frame is dropped (counted) and the newest kept.
     queue_size: int = 10_000
+    #: Bound (bytes of payload) of the same queue: the oldest frames are dropped
+    #: (``queue_full``) to keep the payloads queued under it. A payload larger than
+    #: this or than the decoders' 64 KiB is dropped before it is queued
+    #: (``bad_KIND_frame:too_large``). >= 65536.
+    queue_max_bytes: int = 16 * 1024 * 1024
     #: Most vehicles one process serves in fleet mode (more are counted, dropped).
     max_vehicles: int = 1000
+    #: Fleet: a vehicle with no frame for this long (s) is dropped at the next status
+    #: round (its calibration persisted; a later frame warm-starts it anew), counted
+    #: ``vehicles_expired``. 0 = never.
+    vehicle_idle_s: float = 300.0
+    #: Fleet: when max_vehicles are served, a new vehicle takes the slot of the one
+    #: idle longest if that one has had no frame for at least this long (s; counted
+    #: ``vehicles_evicted``): junk ids cannot lock the real vehicles out. A vehicle
+    #: sending frames more often than this is never evicted.
+    vehicle_evict_idle_s: float = 1.0
+    #: Fleet: most new vehicles admitted per second (a token bucket holding one
+    #: second's worth: a fleet of up to that many joins at once); frames of further
+    #: new ids are dropped in the transport callback, before the queue, counted
+    #: ``new_vehicle_rate`` (their vehicle gets in as tokens come back). A pipeline
+    #: costs about 1.3 ms to create here (500/s: 65 % of a core): a burst of new ids
+    #: must not fill the queue and push the served vehicles' frames out of it.
+    new_vehicles_per_s: float = 500.0
     #: Fuse a gyro stream with the magnetic heading (Kalman filter, table [gyro]).
     gyro_fusion: bool = False
     #: Longest wait (s) of a raw sample for the accelerometer sample of its time when
@@ -82,13 +105,6 @@ class ServiceSection:
     #: Most raw samples waiting for the estimator thread; beyond it a sample is still
     #: answered but not used for estimation (counted: ``estimator_behind``). >= 1.
     estimator_backlog: int = 50_000
-    #: Zenoh: process a frame on the transport thread that received it when nothing
-    #: is queued or being processed (no hand-off to the processing thread: its wake-up
-    #: and the interpreter lock's hand-over cost more than the frame's own work);
-    #: otherwise it is queued as before (queue_size, oldest dropped when full).
-    #: Off by default: measured no cheaper per frame here (docs/benchmarks.md,
-    #: "Service CPU per frame"); kept for A/B runs on other machines.
-    process_in_callback: bool = False
 
     def __post_init__(self) -> None:
         why = None if self.vehicle == "*" else vehicle_id.problem(self.vehicle)
@@ -112,6 +128,14 @@ class ServiceSection:
         for name in ("queue_size", "max_vehicles", "estimator_backlog"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"service.{name}: must be >= 1, got {getattr(self, name)!r}")
+        for name in ("vehicle_idle_s", "vehicle_evict_idle_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ConfigError(f"service.{name}: must be >= 0 s, got {v!r}")
+        _positive("service.new_vehicles_per_s", self.new_vehicles_per_s)
+        if self.queue_max_bytes < QUEUE_MIN_BYTES:
+            raise ConfigError(f"service.queue_max_bytes: must be >= {QUEUE_MIN_BYTES} (one "
+                              f"largest frame), got {self.queue_max_bytes!r}")
         for name in ("mount", "imu_mount"):
             m = np.array(getattr(self, name), dtype=float)
             # entries of a rotation lie in [-1, 1]: checked first, so that a huge
@@ -254,6 +278,17 @@ class ChecksSection:
     #: A step forward in sample time longer than this (s) is counted as a gap
     #: ("mag_gaps"); the sample is used. > 0.
     gap_s: float = 5.0
+    #: A sample (raw, accelerometer or gyro, as it arrives) more than this many mean
+    #: intervals of its stream ahead of the stream's newest sample is held until the
+    #: stream's next sample: if that one is older, the held one was stamped in the
+    #: future and is dropped ("mag_time_future", "accel_time_future",
+    #: "gyro_time_future"), else it is used (a real gap). One future-stamped frame
+    #: then never blocks the genuine samples after it (magsphere/ahead_guard.py).
+    #: 0 = no guard; else > 1.
+    future_jump_periods: float = 3.0
+    #: Longest wait (s, arrival time) of such a held sample for the next sample of
+    #: its stream; it is then used. In (0, 10].
+    future_hold_s: float = 0.5
     #: Relative tolerance of |corrected field| around the calibration's field strength:
     #: outside [1 - tol, 1 + tol] the field is disturbed and the heading of that sample
     #: is published as null ("heading_withheld_field"; the sample still goes to the
@@ -277,6 +312,13 @@ class ChecksSection:
                               f"{self.max_norm_ratio!r}")
         _positive("checks.clock_reset_s", self.clock_reset_s)
         _positive("checks.gap_s", self.gap_s)
+        if not (math.isfinite(self.future_jump_periods) and (
+                self.future_jump_periods == 0 or self.future_jump_periods > 1)):
+            raise ConfigError(f"checks.future_jump_periods: must be 0 (no guard) or > 1, "
+                              f"got {self.future_jump_periods!r}")
+        if not (math.isfinite(self.future_hold_s) and 0 < self.future_hold_s <= 10):
+            raise ConfigError(f"checks.future_hold_s: must be in (0, 10] s, got "
+                              f"{self.future_hold_s!r}")
         for name in ("sensor_id", "imu_sensor_id"):
             v = getattr(self, name)
             if not -1 <= v <= 65535:

@@ -59,6 +59,7 @@ class ZenohFrontend:
         self._queryable = None
         self.encoding = cfg.service.encoding
         self.shard = None  # a sharded fleet instance (magsphere/shard.py)
+        service.vehicle_dropped.append(self.forget)  # an idle slot freed: its outputs go
         if cfg.fleet.shard:
             from magsphere.shard import FleetShard
 
@@ -92,9 +93,7 @@ class ZenohFrontend:
                  [key_for(t, vid) for _, t in streams])
 
     def _on_frame(self, kind: str, template: str):
-        submit = (self.service.offer if self.cfg.service.process_in_callback
-                  else self.service.submit)
-        drop, clock_ns = self.service.drop, self.service.clock_ns
+        submit, drop, clock_ns = self.service.submit, self.service.drop, self.service.clock_ns
         fleet, vehicle = self.fleet, self.cfg.service.vehicle
         vehicles: dict[str, str | None] = {}  # fleet: key -> vehicle id (no regex per frame)
         limit = 4 * self.cfg.service.max_vehicles
