@@ -78,6 +78,16 @@ BROAD_TRIALS = {
     "30_disturbed_stationary_magnet_C": (43.7, 1.81, 1.22, 7.39, 2.56),
     "33_disturbed_attached_magnet_2cm": (44.3, 5.12, 4.73, 8.39, 5.29),
 }
+#: 1-sigma heading error of BROAD's published calibration, deg: SOURCE.md's
+#: "sphere-fit centres within about 2 uT" taken as a 2-sigma offset bound, across
+#: the horizontal field (F cos 69.4 deg, about 15.5 uT, the dip measured on the
+#: trials): atan(1 / 15.5) = 3.7 deg.
+BROAD_HEADING_SIGMA_DEG = math.degrees(math.atan2(1.0, 15.5))
+#: The stage's settings for the BROAD IMU: its magnetometer lags the gyro by 3
+#: samples (10.5 ms at 285.714 Hz), found from the recordings alone (the lag that
+#: best matches the change of the field with -w x m; it is 2-3 samples on each
+#: trial), and the timing left after that is taken as 2 ms (1 sigma).
+BROAD_STAGE = OutputStageConfig(mag_delay_s=3.0 / 285.714, mag_timing_sigma_s=0.002)
 #: The simulated gyro (``sim.gyro_signal``): a MEMS gyro after turn-on calibration.
 GYRO_BIAS_RAD_S = 0.01
 GYRO_NOISE_RAD_S = 0.002
@@ -107,6 +117,10 @@ class Scenario:
     #: The stage gets the simulator's exact calibration instead of the
     #: OnlineCalibrator's (isolates the output stage from the fit).
     exact: bool = False
+    #: A level drive: the estimator is given the simulator's inclination (as
+    #: `fit --location` / the service's [location] do), without which its vertical
+    #: offset is not observable and no calibration is accepted.
+    level: bool = False
 
 
 def _bursts(rec: sim.Recording, rng: np.random.Generator) -> sim.Recording:
@@ -117,9 +131,14 @@ def _bursts(rec: sim.Recording, rng: np.random.Generator) -> sim.Recording:
     return sim.add_spikes(rec, rng, 0.01, 2.0)
 
 
+#: The simulator's inclination (deg) of the level drives, given to their estimator.
+SIM_INCLINATION_DEG = 60.0
+
+
 def _level(rng: np.random.Generator, n: int) -> sim.Recording:
     return sim.level_drive(n, rng, turns=5, max_tilt_deg=5.0, noise_rel=NOISE_REL,
-                           distortion=sim.Distortion.random(rng, F_UT))
+                           distortion=sim.Distortion.random(rng, F_UT),
+                           inclination_deg=SIM_INCLINATION_DEG)
 
 
 SCENARIOS = (
@@ -135,13 +154,13 @@ SCENARIOS = (
     Scenario("hemisphere", "hemisphere (accel)", 3000, True, False,
              lambda r, n: sim.hemisphere(n, r, distortion=sim.Distortion.random(r, F_UT),
                                          noise_rel=NOISE_REL)),
-    Scenario("level_accel", "level drive (accel)", 3000, True, False, _level),
-    Scenario("level_gyro", "level drive (accel+gyro)", 3000, True, True, _level),
-    Scenario("level_mag", "level drive (mag only)", 3000, False, False, _level),
+    Scenario("level_accel", "level drive (accel)", 3000, True, False, _level, level=True),
+    Scenario("level_gyro", "level drive (accel+gyro)", 3000, True, True, _level, level=True),
+    Scenario("level_mag", "level drive (mag only)", 3000, False, False, _level, level=True),
     Scenario("disturbed_gyro", "disturbed drive (accel+gyro)", 6000, True, True,
-             lambda r, n: _bursts(_level(r, n), r)),
+             lambda r, n: _bursts(_level(r, n), r), level=True),
     Scenario("disturbed", "disturbed drive (accel)", 6000, True, False,
-             lambda r, n: _bursts(_level(r, n), r)),
+             lambda r, n: _bursts(_level(r, n), r), level=True),
     Scenario("disturbed_gyro_exact", "disturbed drive (accel+gyro), exact calibration",
              6000, True, True, lambda r, n: _bursts(_level(r, n), r), exact=True),
     Scenario("disturbed_exact", "disturbed drive (accel), exact calibration", 6000, True,
@@ -215,13 +234,15 @@ class _Fixed:
 def run_stage(t: np.ndarray, raw: np.ndarray, accel: np.ndarray | None,
               gyro: np.ndarray | None, *, field_strength: float, config: OutputStageConfig,
               with_fusion: bool = False, fixed: Calibration | None = None,
-              initial: Calibration | None = None) -> tuple[list, int, float, list | None]:
+              initial: Calibration | None = None,
+              inclination_deg: float | None = None) -> tuple[list, int, float, list | None]:
     """(estimates, first-acceptance index or -1, s/sample, Fusion rotations or None).
 
     fixed: a calibration used throughout instead of the OnlineCalibrator's;
     initial: the OnlineCalibrator's warm start (in force at once, refined online).
     """
-    est = (OnlineCalibrator(field_strength=field_strength, initial=initial) if fixed is None
+    est = (OnlineCalibrator(field_strength=field_strength, initial=initial,
+                            inclination_deg=inclination_deg) if fixed is None
            else _Fixed(fixed))
     stage = HeadingOutputStage(config)
     seen = None
@@ -290,7 +311,8 @@ def run_scenario(sc: Scenario, seed: int, n: int) -> tuple[Run, sim.Recording]:
     out, first, cost, fus = run_stage(rec.t_s, rec.raw, rec.accel if sc.accel else None, gyro,
                                       field_strength=F_UT, config=SIM_STAGE,
                                       with_fusion=sc.gyro,
-                                      fixed=exact_calibration(rec) if sc.exact else None)
+                                      fixed=exact_calibration(rec) if sc.exact else None,
+                                      inclination_deg=SIM_INCLINATION_DEG if sc.level else None)
     h, s, d = _arrays(out)
     conv = np.zeros(len(rec), bool)
     if first >= 0:
@@ -385,14 +407,14 @@ def broad_heading_error(r_est: Rotation, r_true: Rotation) -> np.ndarray:
 def broad_calibration(field_ut: float) -> Calibration:
     """BROAD's own calibration (its field is published calibrated): identity, F given.
 
-    The heading uncertainty it is stated with (1 deg) is this benchmark's choice,
-    from SOURCE.md's "sphere-fit centres within about 2 uT" over a horizontal
-    field of about 16 uT, taken as a 2-sigma bound; the alignment is the identity
-    with 0.5 deg per axis.
+    The heading uncertainty it is stated with is ``BROAD_HEADING_SIGMA_DEG``
+    (3.7 deg; it was 1 deg, which is atan(2 uT / 16 uT) / 7 rather than the
+    stated 2-sigma bound's / 2); the alignment is the identity with 0.5 deg per axis.
     """
     return Calibration(np.zeros(3), np.eye(3), field_ut, "uT", "symmetric",
                        SeedModel(1.0, 1.0, 1.0, 0.0, 0.0, 0.0),
-                       FitQuality(1000, 1.0, 0.01, 1.0, True), heading_uncertainty_deg=1.0,
+                       FitQuality(1000, 1.0, 0.01, 1.0, True),
+                       heading_uncertainty_deg=BROAD_HEADING_SIGMA_DEG,
                        alignment=np.eye(3),
                        extra={"alignment": {"sigma_deg": [0.5, 0.5, 0.5], "dip_deg": None}})
 
@@ -400,7 +422,8 @@ def broad_calibration(field_ut: float) -> Calibration:
 def broad_table(limit: int | None) -> str | None:
     if not BROAD_DIR.is_dir():
         return None
-    headers = ["trial", "calibration", "part", "samples", "with heading", "heading RMS deg",
+    headers = ["trial", "calibration", "part", "samples", "with heading", "no heading (n)",
+               "heading RMS deg",
                "median sigma deg", "coverage 1.96s", "mean NEES", "flag>3s", "Fusion RMS deg",
                "Madgwick common/best", "Mahony common/best"]
     rows = []
@@ -422,7 +445,7 @@ def broad_table(limit: int | None) -> str | None:
                 ("online, cold", None, None),
                 ("online, warm from BROAD's", broad_calibration(field), None)):
             out, _, _, fus = run_stage(d["t"][:n], raw, acc, gyr, field_strength=field,
-                                       config=OutputStageConfig(), with_fusion=True,
+                                       config=BROAD_STAGE, with_fusion=True,
                                        initial=initial, fixed=fixed)
             has = np.array([o.heading_deg is not None for o in out])
             est = np.array([[o.heading_deg or 0.0, o.pitch_deg, o.roll_deg] for o in out])
@@ -449,7 +472,8 @@ def broad_table(limit: int | None) -> str | None:
                 with_h = f"{np.mean(has[mask]):.2f}"
                 fm = fus_err[mask]
                 fr = f"{np.sqrt(np.nanmean(fm ** 2)):.2f}" if np.any(np.isfinite(fm)) else "-"
-                rows.append([trial, start, part, sc["n"], with_h, *_cells(sc), fr,
+                rows.append([trial, start, part, sc["n"], with_h, int(np.sum(mask & ~has)),
+                             *_cells(sc), fr,
                              f"{mc} / {mb}", f"{hc} / {hb}"])
     return table(headers, rows)
 
@@ -526,7 +550,9 @@ def main(argv: list[str] | None = None) -> int:
           f"{GYRO_BIAS_RAD_S} rad/s), noise {GYRO_NOISE_RAD_S} rad/s per sample, walk "
           f"{GYRO_WALK_RAD_S_RT_S} rad/s/sqrt(s); after convergence = from {CONVERGED_S:g} s "
           "after the first acceptance; 'disturbed' = samples carrying an injected "
-          "disturbance (truth).")
+          "disturbance (truth); level and disturbed drives: the estimator is given the "
+          f"simulator's inclination ({SIM_INCLINATION_DEG:g} deg), without which a level "
+          "drive's vertical offset is not observable.")
     print()
     tab, _ = simulated_table(seeds, args.quick)
     print(tab)

@@ -79,7 +79,7 @@ def run_seed(seed: int, threshold_deg: float) -> dict:
         save_calibration(os.path.join(d, "v1.calibration.json"), est.calibration)
         p = VehiclePipeline(VehicleSettings(
             vehicle="v1", state_dir=d, field_strength=F_UT, units="uT", convention="symmetric",
-            estimator=EstimatorConfig(), gyro=None, declination_deg=None, pair_max_gap_s=0.2,
+            estimator=EstimatorConfig(), use_gyro=False, declination_deg=None, pair_max_gap_s=0.2,
             persistence=PersistenceSection(confirm_move_above_deg=threshold_deg)))
         before = sim.tumble(1000, rng, distortion=dist)
         rms0, n0 = _rms(_feed(p, before, 50.0, 0), before)
@@ -104,7 +104,7 @@ def cold_start_drive(seed: int, pers: PersistenceSection) -> dict:
     with tempfile.TemporaryDirectory() as d:
         p = VehiclePipeline(VehicleSettings(
             vehicle="v1", state_dir=d, field_strength=F_UT, units="uT", convention="symmetric",
-            estimator=EstimatorConfig(), gyro=None, declination_deg=None, pair_max_gap_s=0.2,
+            estimator=EstimatorConfig(), use_gyro=False, declination_deg=None, pair_max_gap_s=0.2,
             persistence=pers))
         for rec in (sim.level_drive(3000, rng, distortion=dist),
                     sim.figure8(3000, rng, distortion=dist),

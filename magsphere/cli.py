@@ -30,7 +30,7 @@ import math
 import os
 import sys
 from collections.abc import Iterator
-from datetime import UTC, datetime
+from datetime import UTC, date, datetime
 from typing import Any
 
 import numpy as np
@@ -40,8 +40,9 @@ from magsphere.csvlog import LogChunk, LogFormatError, LogStats, parse_columns
 from magsphere.extras import MissingExtra, extra_for, require
 from magsphere.online.config import ConfigError, EstimatorConfig
 from magsphere.online.estimator import Decision, OnlineCalibrator
-from magsphere.online.heading import magnetic_heading_deg_scalar
+from magsphere.online.output_stage import HeadingOutputStage
 from magsphere.online.record import FORMAT, to_record
+from magsphere.online.spread_record import spread_for
 from magsphere.online.types import Calibration, CalibrationError, InvalidSample
 from magsphere.output_file import OutputError, atomic_output, resolve_output
 from magsphere.persistence import load_calibration, record_json
@@ -59,7 +60,13 @@ EXIT_NO_CALIBRATION = 3
 
 #: First columns of the replay CSV, fixed by CONVENTIONS.md; then the extras.
 REPLAY_COLUMNS = ("t", "state", "heading_deg", "cx", "cy", "cz", "offset_x", "offset_y", "offset_z")
-REPLAY_EXTRA_COLUMNS = ("uncertainty_deg", "model")
+#: uncertainty_deg: the sample's own total 1-sigma; disturbed: 0/1 (CONVENTIONS.md,
+#: "Per-sample uncertainty"; online.output_stage).
+REPLAY_EXTRA_COLUMNS = ("uncertainty_deg", "model", "disturbed")
+#: Replay's output stage: 1-sigma heading error (deg) taken for a calibration whose
+#: record carries no spread (``--calibration`` of an older or foreign record), the
+#: service's ``output.fallback_calibration_sigma_deg`` default.
+REPLAY_FALLBACK_CALIBRATION_SIGMA_DEG = 1.0
 
 
 class _UsageError(Exception):
@@ -216,6 +223,62 @@ def _field_settings(
     return None, "uT"
 
 
+def _inclination(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (math.isfinite(value) and -90.0 < value < 90.0):
+        raise argparse.ArgumentTypeError(f"must be in (-90, 90) deg, got {text!r}")
+    return value
+
+
+def _location(text: str) -> tuple[float, float, float]:
+    parts = text.split(",")
+    try:
+        values = [float(v) for v in parts]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not LAT,LON[,ALT_M]: {text!r}") from None
+    if len(values) not in (2, 3) or not all(math.isfinite(v) for v in values):
+        raise argparse.ArgumentTypeError(f"not LAT,LON[,ALT_M]: {text!r}")
+    if not (-90.0 <= values[0] <= 90.0 and -180.0 <= values[1] <= 360.0):
+        raise argparse.ArgumentTypeError(f"latitude or longitude out of range: {text!r}")
+    return values[0], values[1], values[2] if len(values) == 3 else 0.0
+
+
+def _iso_date(text: str) -> date:
+    try:
+        return date.fromisoformat(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not YYYY-MM-DD: {text!r}") from None
+
+
+def _priors(args: argparse.Namespace) -> tuple[float | None, float | None]:
+    """(field strength uT or None, inclination deg or None) given by --inclination or,
+    from the World Magnetic Model, by --location (the field strength only when
+    --field-strength is absent). Notes on stderr say where they came from."""
+    inclination = args.inclination
+    if args.location is None:
+        if args.date is not None:
+            raise _UsageError("--date needs --location")
+        return None, inclination
+    from magsphere.geomag import GeomagError, field_at
+
+    lat, lon, alt = args.location
+    when = args.date or datetime.now(UTC).date()
+    try:
+        g = field_at(lat, lon, alt, when)
+    except GeomagError as exc:
+        raise _UsageError(f"--location: {exc}") from None
+    strength = None if args.field_strength is not None else g.intensity_ut
+    if inclination is None:
+        inclination = g.inclination_deg
+    _err(f"note: {g.model} at {lat:g}, {lon:g} on {when.isoformat()}: inclination "
+         f"{g.inclination_deg:.2f} deg, field strength {g.intensity_ut:.2f} uT"
+         + ("" if args.inclination is None else "; --inclination given, used instead"))
+    return strength, inclination
+
+
 def _counters_text(est: OnlineCalibrator) -> str:
     st = est.status
     bad_accel = int(getattr(est, "n_bad_accel", 0))
@@ -261,10 +324,14 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         _check_output(args.output, args.file, "--output")
     if args.plot is not None:
         _check_output(args.plot, args.file, "--plot")
+    wmm_strength, inclination = _priors(args)
     log, chunks = _stream_log(args)
     field_strength, units = _field_settings(args)
+    if wmm_strength is not None:
+        field_strength, units = wmm_strength, "uT"
     est = OnlineCalibrator(
-        config, field_strength=field_strength, units=units, convention=args.convention
+        config, field_strength=field_strength, units=units, convention=args.convention,
+        inclination_deg=inclination,
     )
     keep: list[LogChunk] = []  # what the report plots show (a bounded subsample)
     kept = 0
@@ -375,14 +442,17 @@ def _write_fit_report(args: argparse.Namespace, source: str, log: LogChunk,
 
 # ----------------------------------------------------------------- replay
 def _rows(chunks: Iterator[LogChunk], progress: Progress | None = None):
-    """(index, t_s, (x, y, z), accel tuple or None) for every usable row, streamed."""
+    """(index, t_s, (x, y, z), accel tuple or None, gyro tuple or None) for every
+    usable row, streamed."""
     i = 0
     for c in chunks:
         if progress is not None:
             progress.update()
         acc = c.accel.tolist() if c.accel is not None else None
+        gyr = c.gyro.tolist() if c.gyro is not None else None
         for k, (t, r) in enumerate(zip(c.t_s.tolist(), c.raw.tolist(), strict=True)):
-            yield i, t, r, (acc[k] if acc is not None else None)
+            yield (i, t, r, (acc[k] if acc is not None else None),
+                   (gyr[k] if gyr is not None else None))
             i += 1
 
 
@@ -415,13 +485,16 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     if args.rerun_save is not None and os.path.realpath(args.rerun_save) == os.path.realpath(
             args.output):
         raise _UsageError("--rerun-save and --output name the same file")
+    wmm_strength, inclination = _priors(args)
     log, chunks = _stream_log(args)
     field_strength, units = _field_settings(args, initial)
+    if wmm_strength is not None and (initial is None or initial.units == "raw"):
+        field_strength, units = wmm_strength, "uT"
     est = OnlineCalibrator(
         config, field_strength=field_strength, units=units, convention=args.convention,
-        initial=initial,
+        initial=initial, inclination_deg=inclination,
     )
-    if not log.has_accel:
+    if not log.has_accel and not log.has_gyro:
         _err("note: no accelerometer in the log: heading_deg assumes a level sensor")
     view = _open_view(args.rerun_save, log.source) if args.rerun_save is not None else None
     progress = Progress("replay", log, args.progress)
@@ -455,8 +528,12 @@ def _replay_rows(args, log: LogStats, chunks: Iterator[LogChunk], est, out, view
     writer.writerow(REPLAY_COLUMNS + REPLAY_EXTRA_COLUMNS)
     cal_seen: Calibration | None = None
     fixed: list[str] = []
+    model = ""
     off = mat = None
-    for i, t_i, (x, y, z), a in _rows(chunks, progress):
+    # the service's output stage: attitude (gyro-aided when the log has gx,gy,gz),
+    # the sample's own sigma and disturbance flag
+    stage = HeadingOutputStage()
+    for i, t_i, (x, y, z), a, g in _rows(chunks, progress):
         last_t = t_i
         try:
             ok = est.update((x, y, z), a) if a is not None else est.update((x, y, z))
@@ -470,7 +547,7 @@ def _replay_rows(args, log: LogStats, chunks: Iterator[LogChunk], est, out, view
         cal = est.calibration
         if cal is None:
             writer.writerow((_fmt_t(t_i), est.state.value, "", "", "", "", "", "", "",
-                             "", ""))
+                             "", "", ""))
             rows += 1
             if view is not None:
                 view.log_sample(i, t_i, (x, y, z), True, None)
@@ -480,23 +557,23 @@ def _replay_rows(args, log: LogStats, chunks: Iterator[LogChunk], est, out, view
             cal_seen = cal
             off = cal.offset.tolist()
             mat = cal.body_matrix.tolist()
-            fixed = [_fmt(v) for v in off] + [
-                _fmt(cal.heading_uncertainty_deg), cal.model.value
-            ]
+            fixed = [_fmt(v) for v in off]
+            model = cal.model.value
+            spread, _ = spread_for(cal, REPLAY_FALLBACK_CALIBRATION_SIGMA_DEG)
+            stage.set_calibration(cal, spread)
         dx, dy, dz = x - off[0], y - off[1], z - off[2]
         cx = mat[0][0] * dx + mat[0][1] * dy + mat[0][2] * dz
         cy = mat[1][0] * dx + mat[1][1] * dy + mat[1][2] * dz
         cz = mat[2][0] * dx + mat[2][1] * dy + mat[2][2] * dz
-        try:
-            heading = (
-                magnetic_heading_deg_scalar(cx, cy, cz, *a) if a is not None
-                else magnetic_heading_deg_scalar(cx, cy, cz)
-            )
-        except ValueError:  # zero specific force (free fall): tilt is undefined
-            heading = None
+        free_fall = a is not None and a[0] == 0.0 and a[1] == 0.0 and a[2] == 0.0
+        out_i = stage.update(t_i, np.array((cx, cy, cz)), None if free_fall else a, g)
+        heading, unc = out_i.heading_deg, out_i.uncertainty_deg
+        if free_fall and g is None:  # zero specific force: the tilt is undefined
+            heading = unc = None
             no_tilt += 1
         writer.writerow([_fmt_t(t_i), est.state.value, _fmt(heading), _fmt(cx),
-                         _fmt(cy), _fmt(cz), *fixed])
+                         _fmt(cy), _fmt(cz), *fixed, _fmt(unc), model,
+                         "1" if out_i.disturbed else "0"])
         rows += 1
         if view is not None:
             view.log_sample(i, t_i, (x, y, z), view.gate(est, (x, y, z)),
@@ -593,6 +670,24 @@ def _add_estimator_options(p: argparse.ArgumentParser) -> None:
         "--field-strength", type=_positive_float, metavar="F",
         help="expected |field| after correction, in uT; without it the calibration is in "
              "raw units ('raw')",
+    )
+    p.add_argument(
+        "--inclination", type=_inclination, metavar="DEG",
+        help="the field's inclination (dip below the horizontal, deg, positive down): "
+             "a level drive's vertical offset, which the data alone do not determine, is "
+             "then set by the dip (without it, or --location, such a fit is refused with "
+             "reason 'not observable')",
+    )
+    p.add_argument(
+        "--location", type=_location, metavar="LAT,LON[,ALT_M]",
+        help="where the log was recorded (geodetic deg, altitude m above the WGS 84 "
+             "ellipsoid): the World Magnetic Model's inclination is used as above, and "
+             "its field strength when --field-strength is not given (needs wmm-calculator, "
+             "in the zenoh extra)",
+    )
+    p.add_argument(
+        "--date", type=_iso_date, metavar="YYYY-MM-DD",
+        help="with --location: the date of the log (default today)",
     )
     p.add_argument(
         "--convention", choices=("symmetric", "seed"), default="symmetric",
@@ -736,6 +831,8 @@ def _require_extras(args: argparse.Namespace) -> None:
     ``run`` checks its transport's extra itself, once its settings are read.
     """
     cmd = args.command
+    if cmd in ("fit", "replay") and getattr(args, "location", None) is not None:
+        require(f"magsphere {cmd} --location", "zenoh", ("wmm",))
     if cmd == "fit" and (args.plot is not None or args.report is not None):
         require("magsphere fit --plot/--report", "viz", ("matplotlib",))
     elif cmd == "replay" and args.rerun_save is not None:

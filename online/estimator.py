@@ -45,7 +45,7 @@ from dataclasses import replace
 import numpy as np
 
 from . import decision as decisions
-from . import drift
+from . import drift, quadric
 from .candidates import (
     CandidateFitter,
     coefficient_covariance,
@@ -58,8 +58,10 @@ from .drift_tracker import DriftTracker
 from .gate import Gate
 from .information import InformationState, fibonacci_directions
 from .intake import Intake, RecentRing
+from .spread_record import with_spread
 from .status import EstimatorCounters, EstimatorStatus
 from .types import Calibration, Ellipsoid, EstimatorState, FitModel, Reason
+from .uncertainty import CalibrationSpread, spread_from_fit
 
 _CHUNK = 1 << 16  # vectorised path: samples per block (stays in cache)
 
@@ -74,6 +76,11 @@ class OnlineCalibrator:
     units : unit of F, recorded in the calibration.
     convention : "symmetric" (default) or "seed" (the paper's K^-1).
     initial : a calibration to start from (warm start); it is in force at once.
+    inclination_deg : the field's inclination (deg, positive down) when known (given,
+        or the World Magnetic Model's at the vehicle's location, passed in by the
+        application): a level drive's vertical offset, which the data do not
+        determine, is then pinned by the dip (:mod:`online.observability`); without
+        it such a fit is refused with reason NOT_OBSERVABLE.
     """
 
     def __init__(
@@ -84,6 +91,7 @@ class OnlineCalibrator:
         units: str = "uT",
         convention: str = "symmetric",
         initial: Calibration | None = None,
+        inclination_deg: float | None = None,
     ) -> None:
         self.config = cfg = config or EstimatorConfig()
         if convention not in ("symmetric", "seed"):
@@ -92,7 +100,13 @@ class OnlineCalibrator:
             math.isfinite(field_strength) and field_strength > 0
         ):
             raise ValueError(f"field_strength must be a positive number, got {field_strength!r}")
+        if inclination_deg is not None and not (
+            math.isfinite(inclination_deg) and -90.0 < inclination_deg < 90.0
+        ):
+            raise ValueError(f"inclination_deg must be a number in (-90, 90), got "
+                             f"{inclination_deg!r}")
         self.field_strength = field_strength
+        self.inclination_deg = inclination_deg
         self.units = units if field_strength is not None else "raw"
         self.convention = convention
         # collaborators
@@ -100,7 +114,8 @@ class OnlineCalibrator:
         self._gate = Gate(cfg)
         self._intake = Intake(cfg)
         self._recent = RecentRing(cfg.recent_samples)
-        self._fitter = CandidateFitter(cfg, field_strength, self.units, convention)
+        self._fitter = CandidateFitter(cfg, field_strength, self.units, convention,
+                                       inclination_deg)
         self._drift = DriftTracker(cfg)
         # per-sample path: samples waiting to be handled as a block
         self._buf: list[tuple[float, float, float, float, float, float]] = []
@@ -281,8 +296,7 @@ class OnlineCalibrator:
         if (self.calibration is not None and self._last_decision is not None and not force
                 and not grew):
             return self._last_decision
-        decision = self._judge(final=force)
-        self._apply(decision)
+        decision = self._apply(self._judge(final=force))
         if drift_note:
             self.message = f"{self.message}; {drift_note}"
         self._last_decision = decision
@@ -318,7 +332,9 @@ class OnlineCalibrator:
         """When the next evaluation comes (``n_eff``: effective samples in the fit)."""
         cfg = self.config
         every = cfg.evaluate_every
-        if self.calibration is not None:
+        if self.calibration is not None or self.reason is Reason.NOT_OBSERVABLE:
+            # (not observable: more samples of the same attitudes do not help, so the
+            # fit waits for growth too; on a level log this cut the evaluations 3.5x)
             # fit again once the effective sample count grew by evaluate_growth,
             # within [evaluate_every, evaluate_every_accepted] samples from now
             every = int(min(max(cfg.evaluate_growth * n_eff, cfg.evaluate_every),
@@ -336,12 +352,17 @@ class OnlineCalibrator:
         self.last_coverage = coverage
         return self._fitter.best(info, self._n_fit, coverage, pos)
 
-    def _apply(self, d: Decision) -> None:
-        """Put the decision into effect: a replacement goes into force."""
+    def _apply(self, d: Decision) -> Decision:
+        """Put the decision into effect: a replacement goes into force (carrying its
+        spread: the decision returned names that calibration)."""
         cfg, info = self.config, self._info
         self.candidate = d.candidate
         if d.replace_current and d.candidate is not None:
             first = self.calibration is None or not self._gate.gating
+            # the calibration carries its fit's spread (the information now is the
+            # one it was fitted on), so the per-sample sigma and its record have it
+            self.candidate = self._with_spread(d.candidate)
+            d = replace(d, candidate=self.candidate)
             self.calibration = d.candidate
             self.model = d.model
             self.n_acceptances += 1
@@ -358,6 +379,21 @@ class OnlineCalibrator:
                 info.anchor_prior(d.candidate.ellipsoid, self.last_coverage,
                                   self._intake.n_decided)
         self.state, self.reason, self.message = decisions.outcome(d, self.calibration)
+        return d
+
+    def _with_spread(self, cal: Calibration) -> Calibration:
+        """``cal`` with the spread of the fit behind it (``online.spread_record``)."""
+        pos = self._intake.n_decided
+        cov = coefficient_covariance(self._info, pos, cal.model)
+        z = self._info.total(pos)
+        if cov is None or not np.all(np.isfinite(z)):
+            return cal
+        try:
+            theta, _, _ = quadric.solve(z, cal.model)
+            spread = spread_from_fit(theta, cov, cal.model, cal.field_strength)
+        except (np.linalg.LinAlgError, ValueError):
+            spread = CalibrationSpread.none()  # no linear spread: the fallback applies
+        return with_spread(cal, spread)
 
     def _purge_recent_outliers(self) -> int:
         """At the first acceptance, take the recent samples the new calibration gates

@@ -134,7 +134,7 @@ def _pipeline() -> VehiclePipeline:
     cfg = ServiceConfig(service=ServiceSection(vehicle="car1", state_dir="", field_strength=F))
     settings = VehicleSettings(
         vehicle="car1", state_dir=None, field_strength=F, units="uT", convention="symmetric",
-        estimator=cfg.estimator, gyro=None, declination_deg=None, pair_max_gap_s=0.2,
+        estimator=cfg.estimator, use_gyro=False, declination_deg=None, pair_max_gap_s=0.2,
         checks=cfg.checks)
     return VehiclePipeline(settings, now=lambda: 0.0)
 
