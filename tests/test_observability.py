@@ -238,6 +238,6 @@ def test_service_location_gives_every_vehicle_the_dip_prior(tmp_path: Path) -> N
     assert inc == pytest.approx(g.inclination_deg)
     assert inclination_for(ServiceConfig()) is None
     settings = VehicleSettings(vehicle="v1", state_dir=None, field_strength=F, units="uT",
-                               convention="symmetric", estimator=EstimatorConfig(), gyro=None,
+                               convention="symmetric", estimator=EstimatorConfig(), use_gyro=False,
                                declination_deg=None, pair_max_gap_s=0.2, inclination_deg=inc)
     assert VehiclePipeline(settings).estimator.inclination_deg == pytest.approx(inc)

@@ -417,5 +417,6 @@ def test_a_record_with_a_refused_alignment_estimate_loads_again(tmp_path):
     save_calibration(path, cal)
     back = load_calibration(path)
     assert back.alignment is None and np.allclose(back.offset, cal.offset)
-    assert back.extra["alignment"]["refused"].startswith("misalignment")
+    kept = back.extra.get("alignment_refused", back.extra.get("alignment"))
+    assert kept["refused"].startswith("misalignment")
     assert from_record(to_record(back)).alignment is None
