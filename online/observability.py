@@ -147,6 +147,24 @@ def analyse(theta: np.ndarray, zff: np.ndarray, weight: float,
                          tuple(float(x) for x in vec))
 
 
+def _horizontal_moments(z: np.ndarray, theta: np.ndarray):
+    """The sample moments of information ``z`` about the centre of quadric ``theta``
+    (normalised units): (n, mean, second moments, covariance, A, centre,
+    mean |W_h (u_h - c_h)|^2), the last the horizontal part through A's 2x2 block;
+    None when the moments are empty."""
+    n, su, s2 = quadric.moments(z)
+    if not n > 0:
+        return None
+    a, b, _ = quadric.theta_to_quadric(theta)
+    cu = -np.linalg.solve(a, b)
+    mean = su / n
+    cov = s2 / n - np.outer(mean, mean)
+    ah = a[:2, :2]
+    dh = mean[:2] - cu[:2]
+    hh = float(np.sum(ah * cov[:2, :2]) + dh @ ah @ dh)
+    return n, mean, s2, cov, a, cu, hh
+
+
 def dip_pinned_centre_z(z: np.ndarray, theta: np.ndarray, inclination_deg: float,
                         moments: np.ndarray | None = None) -> float | None:
     """Centre z (normalised units) that gives the corrected field the dip
@@ -169,16 +187,11 @@ def dip_pinned_centre_z(z: np.ndarray, theta: np.ndarray, inclination_deg: float
     from .accel_moments import I_ONE, q_index
     from .extraction import symmetric_sqrt
 
-    n, su, s2 = quadric.moments(z)
-    if not n > 0:
+    hm = _horizontal_moments(z, theta)
+    if hm is None:
         return None
-    a, b, _ = quadric.theta_to_quadric(theta)
-    cu = -np.linalg.solve(a, b)
-    mean = su / n
-    cov = s2 / n - np.outer(mean, mean)
+    n, mean, s2, cov, a, cu, hh = hm
     ah = a[:2, :2]
-    dh = mean[:2] - cu[:2]
-    hh = float(np.sum(ah * cov[:2, :2]) + dh @ ah @ dh)  # mean |W_h (u_h - c_h)|^2
     z1, z2 = float(mean[2]), float(s2[2, 2] / n)
     if not np.all(np.linalg.eigvalsh(ah) > 0):
         return None  # the horizontal part is no ellipse: nothing to pin
@@ -246,16 +259,10 @@ def tilt_from_field(z: np.ndarray, theta: np.ndarray) -> float | None:
     tilt (an estimate: a slope always faced the same way reads as less). None when the
     moments are empty.
     """
-    n, su, s2 = quadric.moments(z)
-    if not n > 0:
+    hm = _horizontal_moments(z, theta)
+    if hm is None:
         return None
-    a, b, _ = quadric.theta_to_quadric(theta)
-    cu = -np.linalg.solve(a, b)
-    mean = su / n
-    cov = s2 / n - np.outer(mean, mean)
-    ah = a[:2, :2]
-    dh = mean[:2] - cu[:2]
-    h2 = float(np.sum(ah * cov[:2, :2]) + dh @ ah @ dh)
+    _, _, _, cov, a, _, h2 = hm
     vz = float(a[2, 2]) * max(float(cov[2, 2]), 0.0)
     if not h2 > 0:
         return None
